@@ -1,0 +1,22 @@
+"""Control laws as CasADi Functions, the closed loop and its metrics."""
+
+from .base import Controller, Gains, GainsError
+from .bsmc import BSMC, BSMCGains
+from .bsmc_lyap import BSMCLyap
+from .bsp import Backstepping, BSPGains
+from .pd import PD, PDGains
+
+CONTROLLERS: dict[str, type[Controller]] = {c.name: c for c in (PD, Backstepping, BSMC, BSMCLyap)}
+
+
+def get_controller(name: str) -> type[Controller]:
+    try:
+        return CONTROLLERS[name]
+    except KeyError:
+        raise ValueError(f"controller: unknown {name!r}, expected one of {', '.join(CONTROLLERS)}") from None
+
+
+__all__ = [
+    "BSMC", "BSMCGains", "BSMCLyap", "BSPGains", "Backstepping", "CONTROLLERS", "Controller",
+    "Gains", "GainsError", "PD", "PDGains", "get_controller",
+]

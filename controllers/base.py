@@ -1,0 +1,145 @@
+"""The interface every control law shares, and validated diagonal gains.
+
+A law is a CasADi Function `law(t, theta, dtheta, k) -> tau` built on the
+controller's own nominal model and reference: it sees only measured joint
+angles and velocities (design.md Sec. 6); k is the gain vector from
+`Gains.vector()`. Adding a controller means adding one file that subclasses
+`Controller` and registering it in `controllers/__init__.py`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, fields
+from typing import Any, ClassVar
+
+import casadi as ca
+import numpy as np
+
+from model import DeltaRobot
+from model.trajectories import Reference
+
+
+class GainsError(ValueError):
+    """A gain entry that is not positive and finite; names the gain and joint."""
+
+
+@dataclass(frozen=True)
+class Gains:
+    """Diagonal gain matrices as (3,) tuples, one entry per joint, plus scalar options.
+
+    Subclasses list the diagonal fields in `diagonal` and scalar fields in `scalars`.
+    """
+
+    diagonal: ClassVar[tuple[str, ...]] = ()
+    scalars: ClassVar[tuple[str, ...]] = ()
+
+    def __post_init__(self) -> None:
+        for name in self.diagonal:
+            raw = getattr(self, name)
+            try:
+                vals = tuple(float(v) for v in np.asarray(raw, dtype=float).ravel())
+            except (TypeError, ValueError):
+                raise GainsError(f"{name}: expected 3 numbers (one per joint), got {raw!r}") from None
+            if len(vals) != 3:
+                raise GainsError(f"{name}: expected 3 entries (one per joint), got {len(vals)}")
+            for j, v in enumerate(vals):
+                if not (math.isfinite(v) and v > 0.0):
+                    raise GainsError(f"{name}[joint {j + 1}]: must be positive and finite, got {v!r}")
+            object.__setattr__(self, name, vals)
+        for name in self.scalars:
+            v = getattr(self, name)
+            if isinstance(v, bool):
+                continue
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0.0):
+                raise GainsError(f"{name}: must be positive and finite, got {v!r}")
+            object.__setattr__(self, name, float(v))
+
+    @classmethod
+    def size(cls) -> int:
+        return 3 * len(cls.diagonal) + len(cls.scalars)
+
+    def vector(self) -> np.ndarray:
+        parts = [np.asarray(getattr(self, n), float) for n in self.diagonal]
+        parts += [np.array([float(getattr(self, n))]) for n in self.scalars]
+        return np.concatenate(parts) if parts else np.zeros(0)
+
+    @classmethod
+    def from_vector(cls, k: Any) -> Gains:
+        k = np.asarray(k, float).ravel()
+        if k.size != cls.size():
+            raise GainsError(f"gain vector: expected {cls.size()} entries, got {k.size}")
+        kw: dict[str, Any] = {n: tuple(k[3 * i : 3 * i + 3]) for i, n in enumerate(cls.diagonal)}
+        off = 3 * len(cls.diagonal)
+        defaults = cls()
+        for i, n in enumerate(cls.scalars):
+            kw[n] = type(getattr(defaults, n))(k[off + i])
+        return cls(**kw)
+
+    @classmethod
+    def symbols(cls, k: ca.SX) -> dict[str, ca.SX]:
+        """Split a symbolic gain vector into named (3,) diagonals and scalars."""
+        out: dict[str, ca.SX] = {n: k[3 * i : 3 * i + 3] for i, n in enumerate(cls.diagonal)}
+        off = 3 * len(cls.diagonal)
+        out.update({n: k[off + i] for i, n in enumerate(cls.scalars)})
+        return out
+
+    def to_dict(self) -> dict[str, Any]:
+        d: dict[str, Any] = {n: [float(v) for v in getattr(self, n)] for n in self.diagonal}
+        for n in self.scalars:
+            v = getattr(self, n)
+            d[n] = v if isinstance(v, bool) else float(v)
+        return d
+
+    @classmethod
+    def from_dict(cls, data: Any, source: str = "gains") -> Gains:
+        if not isinstance(data, dict):
+            raise GainsError(f"{source}: expected a mapping of gain names, got {type(data).__name__}")
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(map(str, data)) - known)
+        if unknown:
+            raise GainsError(f"{source}: unknown gain {unknown[0]!r} (expected {', '.join(sorted(known))})")
+        return cls(**data)
+
+    def replace(self, **changes: Any) -> Gains:
+        return dataclasses.replace(self, **changes)
+
+
+class Controller:
+    """One control law. Subclasses set `name`, `gains_cls` and implement `torque`."""
+
+    name: ClassVar[str]
+    gains_cls: ClassVar[type[Gains]]
+    description: ClassVar[str] = ""
+
+    def __init__(self, robot: DeltaRobot, reference: Reference) -> None:
+        self.robot = robot  # the controller's nominal model
+        self.reference = reference
+        t = ca.SX.sym("t")
+        theta = ca.SX.sym("theta", 3)
+        dtheta = ca.SX.sym("dtheta", 3)
+        k = ca.SX.sym("k", self.gains_cls.size())
+        tau = self.torque(self.signals(t, theta, dtheta), self.gains_cls.symbols(k))
+        self.law = ca.Function(
+            self.name.replace("-", "_"), [t, theta, dtheta, k], [tau], ["t", "theta", "dtheta", "k"], ["tau"]
+        )
+
+    def signals(self, t: ca.SX, theta: ca.SX, dtheta: ca.SX) -> dict[str, ca.SX]:
+        """Errors and nominal-model terms (design.md Sec. 5 notation), from measurements only."""
+        th_d, dth_d, ddth_d = self.reference.joint(t)
+        p = self.robot.fk(theta)  # the controller's own forward kinematics
+        mbar, cbar, gbar, _ = self.robot.reduced(theta, dtheta, p)
+        return {
+            "theta": theta, "dtheta": dtheta, "theta_d": th_d, "dtheta_d": dth_d, "ddtheta_d": ddth_d,
+            "e1": theta - th_d, "de1": dtheta - dth_d,
+            "Mbar": mbar, "cbar": cbar, "gbar": gbar,
+            "F": ca.solve(mbar, -gbar - cbar),
+        }
+
+    def torque(self, s: dict[str, ca.SX], k: dict[str, ca.SX]) -> ca.SX:
+        raise NotImplementedError
+
+    @classmethod
+    def default_gains(cls) -> Gains:
+        return cls.gains_cls()

@@ -1,0 +1,20 @@
+"""Lyapunov-consistent BSMC (design.md Sec. 5): S2' = -e1 - c2 S2 - eta sat(S2 / phi).
+
+V2' = -e1^T (c1 + mu) e1 - S2^T c2 S2 - S2^T eta sat(S2 / phi) <= 0 by construction.
+"""
+
+from __future__ import annotations
+
+from .base import Controller
+from .bsmc import BSMCGains, sat, sliding_surface
+
+
+class BSMCLyap(Controller):
+    name = "bsmc-lyap"
+    gains_cls = BSMCGains
+    description = "Lyapunov-consistent BSMC variant"
+
+    def torque(self, s, k):
+        _, dalpha1, S2 = sliding_surface(s, k)
+        sliding = -s["e1"] - k["c2"] * S2 - k["eta"] * sat(S2 / k["phi"])
+        return s["Mbar"] @ (sliding + dalpha1 - k["mu"] * s["de1"] - s["F"])

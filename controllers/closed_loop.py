@@ -1,0 +1,186 @@
+"""Plant DAE + control law + reference + disturbance as one IDAS integrator.
+
+Built once per (controller, formulation, trajectory, model pair): gains,
+disturbance parameters and torque limits are integrator parameters, so a new
+gain set or scenario costs one integrator call and no rebuild. Costs are
+quadrature states, so a tuning run needs no dense output.
+
+Thread safety: a CasADi integrator must not be called from two threads at
+once. A `ClosedLoop` holds its integrators; give each thread or process its own
+`ClosedLoop` (processes are the safe default for parallel trials).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+
+from model import DeltaParams, DeltaRobot
+from model.dae import IntegratorOptions, make_formulation
+from model.disturbances import N_PARAMS, disturbance
+from model.scenarios import Scenario, get_scenario
+from model.trajectories import HOME, make_reference
+
+from . import get_controller
+from .base import Gains
+from .results import QUAD_NAMES, CostResult, SimResult
+
+START_POSES = ("home", "reference")
+
+# Default closed-loop tolerances: within 1e-5 rad of a reltol-1e-10 run (tested).
+DEFAULT_OPTIONS = IntegratorOptions(reltol=1e-6, abstol=1e-8, max_num_steps=200_000)
+
+
+class SimulationError(RuntimeError):
+    """IDAS failed on a closed-loop run; the message names the controller and scenario."""
+
+
+@dataclass
+class ClosedLoop:
+    """The closed loop for one controller.
+
+    controller: pd | bsp | bsmc | bsmc-lyap; params: the plant's DeltaParams;
+    nominal: the controller's model (the plant's if None); formulation:
+    reduced | lagrange; controller_options: keyword options of the law.
+    """
+
+    controller: str
+    params: DeltaParams = field(default_factory=DeltaParams)
+    nominal: DeltaParams | None = None
+    formulation: str = "reduced"
+    trajectory: str = "figure8"
+    options: IntegratorOptions = DEFAULT_OPTIONS
+    controller_options: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        t_build = time.perf_counter()
+        cls = get_controller(self.controller)
+        self.gains_cls = cls.gains_cls
+        self.plant = DeltaRobot(self.params)
+        self.nominal_robot = self.plant if self.nominal in (None, self.params) else DeltaRobot(self.nominal)
+        self.reference = make_reference(self.trajectory, self.nominal_robot)
+        self.law = cls(self.nominal_robot, self.reference, **self.controller_options)
+        self.form = make_formulation(self.formulation, self.plant)
+
+        nk = self.gains_cls.size()
+        t = ca.SX.sym("t")
+        x = ca.SX.sym("x", self.form.nx)
+        z = ca.SX.sym("z", self.form.nz)
+        k = ca.SX.sym("k", nk)
+        q = ca.SX.sym("q", N_PARAMS)
+        lim = ca.SX.sym("tau_limit", 3)
+        p = ca.vertcat(k, q, lim)
+        self._np = (nk, N_PARAMS, 3)
+
+        theta, dtheta = self.form.joints(x)
+        tau_cmd = self.law.law(t, theta, dtheta, k)
+        tau = tau_cmd  # the drive applies what is asked (saturation comes with the real-drive scenarios)
+        d = disturbance(t, q)
+        ode, alg = self.form.dae(x, z, tau, d)
+        th_d = self.reference.joint(t)[0]
+        e1 = theta - th_d
+        excess = ca.fmax(ca.fabs(tau_cmd) - lim, 0.0)
+        quad = ca.vertcat(e1**2, ca.fabs(e1), t * ca.fabs(e1), tau**2, excess**2)
+        self._dae = {"t": t, "x": x, "z": z, "p": p, "ode": ode, "alg": alg, "quad": quad}
+        p_ref = self.reference.cartesian(t)[0]
+        self.outputs = ca.Function(
+            "outputs", [t, x, z, p],
+            [theta, dtheta, th_d, tau, tau_cmd, self.form.platform(x, z), p_ref, d],
+            ["t", "x", "z", "p"],
+            ["theta", "dtheta", "theta_ref", "tau", "tau_cmd", "platform", "platform_ref", "d"],
+        )
+        self._integrators: dict[tuple, ca.Function] = {}
+        self.build_time = time.perf_counter() - t_build  # s, graph only; integrators are built on first use
+
+    # ------------------------------------------------------------------ building
+    def integrator(self, duration: float, dt: float | None = None) -> ca.Function:
+        """The IDAS integrator for [0, duration], with output every dt (or only at the end)."""
+        key = (float(duration), None if dt is None else float(dt))
+        F = self._integrators.get(key)
+        if F is None:
+            if dt is None:
+                grid = [float(duration)]
+            else:
+                n = int(round(duration / dt))
+                grid = list(np.linspace(0.0, duration, n + 1)[1:])
+            opts = self.options.casadi()
+            F = ca.integrator(f"cl_{self.controller.replace('-', '_')}", "idas", self._dae, 0.0, grid, opts)
+            self._integrators[key] = F
+        return F
+
+    def parameters(self, gains: Gains, scenario: Scenario, tau_limit=None) -> np.ndarray:
+        if not isinstance(gains, self.gains_cls):
+            raise TypeError(
+                f"gains: expected {self.gains_cls.__name__} for {self.controller}, got {type(gains).__name__}"
+            )
+        lim = np.full(3, np.inf) if tau_limit is None else np.broadcast_to(np.asarray(tau_limit, float), (3,))
+        lim = np.where(np.isfinite(lim), lim, 1e300)
+        return np.concatenate([gains.vector(), scenario.disturbance.vector(), lim])
+
+    def initial_state(self, start: str, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if start == "home":
+            theta0 = self.plant.inverse_kinematics(HOME)
+            dtheta0 = np.zeros(3)
+        elif start == "reference":
+            th, dth, _ = self.reference.joint(0.0)
+            theta0, dtheta0 = np.asarray(th).ravel(), np.asarray(dth).ravel()
+        else:
+            raise ValueError(f"start: unknown {start!r}, expected one of {', '.join(START_POSES)}")
+        x_probe = np.zeros(self.form.nx)
+        x_probe[self.form.i_theta], x_probe[self.form.i_dtheta] = theta0, dtheta0
+        outs = self.outputs(0.0, x_probe, np.zeros(self.form.nz), p)
+        return self.form.initial(theta0, dtheta0, np.asarray(outs[4]).ravel(), np.asarray(outs[7]).ravel())
+
+    # ------------------------------------------------------------------ running
+    def run(
+        self,
+        gains: Gains | None = None,
+        scenario: Scenario | int = 1,
+        start: str = "home",
+        duration: float = 10.0,
+        dt: float | None = None,
+        tau_limit=None,
+    ) -> SimResult | CostResult:
+        """One closed-loop run. dt=None: costs only (CostResult); else dense output on 0:dt:duration."""
+        gains = gains if gains is not None else self.gains_cls()
+        if not isinstance(scenario, Scenario):
+            scenario = get_scenario(scenario)
+        if not (np.isfinite(duration) and duration > 0):
+            raise ValueError(f"duration: expected > 0 s, got {duration!r}")
+        if dt is not None and not (np.isfinite(dt) and 0 < dt <= duration):
+            raise ValueError(f"dt: expected 0 < dt <= duration, got {dt!r}")
+        p = self.parameters(gains, scenario, tau_limit)
+        x0, z0 = self.initial_state(start, p)
+        F = self.integrator(duration, dt)
+        try:
+            out = F(x0=x0, z0=z0, p=p)
+        except RuntimeError as exc:
+            msg = str(exc).strip().splitlines()[-1]
+            raise SimulationError(
+                f"{self.controller} in scenario {scenario.number} from {start}: IDAS failed ({msg})"
+            ) from None
+        q = np.asarray(out["qf"])
+        q_end = q[:, -1]
+        tau0 = np.asarray(self.outputs(0.0, x0, z0, p)[4]).ravel()
+        meta = {
+            "controller": self.controller, "scenario": scenario.number, "start": start,
+            "trajectory": self.trajectory, "formulation": self.formulation,
+            "disturbance": scenario.disturbance.kind, "duration": float(duration),
+        }
+        quads = {name: q_end[3 * i : 3 * i + 3] for i, name in enumerate(QUAD_NAMES)}
+        if dt is None:
+            return CostResult(meta=meta, tau0=tau0, **quads)
+        X = np.hstack([x0[:, None], np.asarray(out["xf"])])
+        Z = np.hstack([z0[:, None], np.asarray(out["zf"])])
+        n = X.shape[1]
+        tgrid = np.linspace(0.0, duration, n)
+        o = self.outputs.map(n)(tgrid, X, Z, np.repeat(p[:, None], n, axis=1))
+        arr = [np.asarray(v).T for v in o]
+        return SimResult(
+            meta=meta, tau0=tau0, **quads,
+            t=tgrid, theta=arr[0], dtheta=arr[1], theta_ref=arr[2], tau=arr[3], tau_cmd=arr[4],
+            p=arr[5], p_ref=arr[6], d=arr[7],
+        )

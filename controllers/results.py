@@ -1,0 +1,121 @@
+"""Results of closed-loop runs and their metrics (design.md Secs. 3 and 6).
+
+Conventions: e1 = theta - theta_ref; costs over the whole horizon from the
+start pose; RMS, max error, RMS tau and chattering after 1 s; convergence is
+the earliest time after which |e1| stays below 2 mrad; peak |tau| includes t = 0.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import pandas as pd
+
+QUAD_NAMES = ("ise", "iae", "itae", "effort", "excess")
+CONVERGENCE_BAND = 2e-3  # rad
+SETTLE_AFTER = 1.0  # s, start of the window for RMS, max error, RMS tau and chattering
+
+CSV_COLUMNS = [
+    "t", "theta1", "theta2", "theta3", "theta1_ref", "theta2_ref", "theta3_ref", "err1", "err2", "err3",
+    "tau1", "tau2", "tau3", "x", "y", "z", "x_ref", "y_ref", "z_ref", "d1", "d2", "d3",
+]
+
+
+@dataclass
+class CostResult:
+    """Quadrature costs, each (3,) per joint: ise rad^2 s, iae rad s, itae rad s^2,
+    effort N^2 m^2 s, excess (N m)^2 s over the torque limit; tau0 (3,) N m at t = 0."""
+
+    meta: dict
+    tau0: np.ndarray
+    ise: np.ndarray
+    iae: np.ndarray
+    itae: np.ndarray
+    effort: np.ndarray
+    excess: np.ndarray
+
+    def cost(self, name: str = "ise") -> float:
+        """Scalar tracking cost: sum over joints (design.md Sec. 6)."""
+        if name not in ("ise", "iae", "itae"):
+            raise ValueError(f"cost: unknown {name!r}, expected ise, iae or itae")
+        return float(np.sum(getattr(self, name)))
+
+    def to_pandas(self) -> pd.DataFrame:
+        df = pd.DataFrame({"joint": [1, 2, 3], **{n: getattr(self, n) for n in QUAD_NAMES}})
+        for k, v in self.meta.items():
+            df.insert(0, k, v) if k in ("controller", "scenario") else None
+        return df
+
+
+@dataclass
+class SimResult(CostResult):
+    """Dense output on the grid t (N,) s: theta, theta_ref (N,3) rad; dtheta rad/s;
+    tau, tau_cmd, d (N,3) N m; p, p_ref (N,3) m."""
+
+    t: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    theta: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    dtheta: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    theta_ref: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    tau: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    tau_cmd: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    p: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    p_ref: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    d: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+
+    @property
+    def err(self) -> np.ndarray:
+        return self.theta - self.theta_ref
+
+    def to_pandas(self) -> pd.DataFrame:
+        """The time series with the CSV columns of design.md Sec. 6, then tau_cmd1..3."""
+        cols: dict[str, np.ndarray] = {"t": self.t}
+        blocks = [("theta", self.theta, "{}{}"), ("theta", self.theta_ref, "{}{}_ref"), ("err", self.err, "{}{}"),
+                  ("tau", self.tau, "{}{}")]
+        for base, arr, fmt in blocks:
+            for j in range(3):
+                cols[fmt.format(base, j + 1)] = arr[:, j]
+        for j, c in enumerate("xyz"):
+            cols[c] = self.p[:, j]
+        for j, c in enumerate("xyz"):
+            cols[f"{c}_ref"] = self.p_ref[:, j]
+        for j in range(3):
+            cols[f"d{j + 1}"] = self.d[:, j]
+        for j in range(3):
+            cols[f"tau_cmd{j + 1}"] = self.tau_cmd[:, j]
+        return pd.DataFrame(cols)
+
+    def metrics(self) -> pd.DataFrame:
+        """Per-joint metrics, one row per joint."""
+        e = self.err
+        late = self.t >= SETTLE_AFTER - 1e-12
+        conv = [convergence_time(self.t, e[:, j]) for j in range(3)]
+        dur = self.t[-1] - self.t[late][0] if late.sum() > 1 else np.nan
+        tv = np.sum(np.abs(np.diff(self.tau[late], axis=0)), axis=0) / dur if late.sum() > 1 else np.full(3, np.nan)
+        cart = np.linalg.norm(self.p - self.p_ref, axis=1)
+        df = pd.DataFrame({
+            "controller": self.meta["controller"],
+            "scenario": self.meta["scenario"],
+            "joint": [1, 2, 3],
+            "ise": self.ise,
+            "iae": self.iae,
+            "itae": self.itae,
+            "effort": self.effort,
+            "rms_err_after_1s": np.sqrt(np.mean(e[late] ** 2, axis=0)),
+            "max_err_after_1s": np.max(np.abs(e[late]), axis=0),
+            "convergence_time": conv,
+            "peak_tau": np.maximum(np.max(np.abs(self.tau_cmd), axis=0), np.abs(self.tau0)),
+            "rms_tau_after_1s": np.sqrt(np.mean(self.tau[late] ** 2, axis=0)),
+            "chattering": tv,
+            "cart_rms_mm": 1e3 * np.sqrt(np.mean(cart**2)),
+        })
+        return df
+
+
+def convergence_time(t: np.ndarray, e: np.ndarray, band: float = CONVERGENCE_BAND) -> float:
+    """Earliest time after which |e| stays below band to the end; NaN if it never does."""
+    outside = np.flatnonzero(np.abs(e) >= band)
+    if outside.size == 0:
+        return float(t[0])
+    last = outside[-1]
+    return float(t[last + 1]) if last + 1 < len(t) else float("nan")

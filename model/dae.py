@@ -1,0 +1,164 @@
+"""The two DAE formulations of the Delta dynamics (design.md Sec. 2), both index 1 for IDAS.
+
+A formulation knows its states and builds residuals for any torque and
+disturbance expression, so the same class serves open-loop runs here and the
+closed loop in `controllers`. Shapes: theta, dtheta, tau, d are (3,); units rad,
+rad/s, N m.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from .robot import DeltaRobot
+
+
+class Formulation:
+    """Common interface: `dae(x, z, tau, d) -> (ode, alg)` and consistent initial values."""
+
+    name: str
+    nx: int
+    nz: int
+    i_theta: slice  # where theta sits in x
+    i_dtheta: slice  # where theta' sits in x
+
+    def __init__(self, robot: DeltaRobot) -> None:
+        self.robot = robot
+        x = ca.SX.sym("x", self.nx)
+        z = ca.SX.sym("z", self.nz)
+        tau = ca.SX.sym("tau", 3)
+        d = ca.SX.sym("d", 3)
+        ode, alg = self.dae(x, z, tau, d)
+        self.ode = ca.Function("ode", [x, z, tau, d], [ode], ["x", "z", "tau", "d"], ["xdot"])
+        self.alg = ca.Function("alg", [x, z, tau, d], [alg], ["x", "z", "tau", "d"], ["alg"])
+
+    def dae(self, x: ca.SX, z: ca.SX, tau: ca.SX, d: ca.SX) -> tuple[ca.SX, ca.SX]:
+        raise NotImplementedError
+
+    def joints(self, x: ca.SX) -> tuple[ca.SX, ca.SX]:
+        """theta, dtheta: the measured joint states, as slices of x (symbolic or numeric)."""
+        return x[self.i_theta], x[self.i_dtheta]
+
+    def platform(self, x: ca.SX | np.ndarray, z: ca.SX | np.ndarray) -> ca.SX | np.ndarray:
+        raise NotImplementedError
+
+    def initial(
+        self, theta0: np.ndarray, dtheta0: np.ndarray, tau0: np.ndarray | None = None, d0: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        raise NotImplementedError
+
+
+class ReducedDAE(Formulation):
+    """x = [theta, theta'] (6), z = p (3): Mbar theta'' + Cbar theta' + gbar + d = tau, f(theta, p) = 0."""
+
+    name = "reduced"
+    nx = 6
+    nz = 3
+    i_theta = slice(0, 3)
+    i_dtheta = slice(3, 6)
+
+    def dae(self, x, z, tau, d):
+        theta, dtheta = x[0:3], x[3:6]
+        mbar, cbar, gbar, _ = self.robot.reduced(theta, dtheta, z)
+        ddtheta = ca.solve(mbar, tau - d - gbar - cbar)
+        return ca.vertcat(dtheta, ddtheta), self.robot.constraint(theta, z)
+
+    def platform(self, x, z):
+        return z
+
+    def initial(self, theta0, dtheta0, tau0=None, d0=None):
+        theta0 = np.asarray(theta0, float).ravel()
+        p0 = self.robot.forward_kinematics(theta0)
+        return np.concatenate([theta0, np.asarray(dtheta0, float).ravel()]), p0
+
+
+class LagrangeDAE(Formulation):
+    """x = [s, s'] (12) with s = (theta, p), z = lambda (3): M s'' = tau - g - Phi^T lambda - d (eq. 9).
+
+    Index 3 as written; the constraint is imposed at acceleration level with
+    Baumgarte stabilisation f'' + 2 a f' + b^2 f = 0, which makes lambda an
+    index-1 algebraic variable and pulls drift back to zero.
+    """
+
+    name = "lagrange"
+    nx = 12
+    nz = 3
+    i_theta = slice(0, 3)
+    i_dtheta = slice(6, 9)
+
+    def __init__(self, robot: DeltaRobot, baumgarte: float = 40.0) -> None:
+        # 1/s, critically damped drift rate. Measured on the free fall from home at
+        # reltol 1e-8 (max |f| over 0.4 s): 20 -> 1.0e-8, 40 -> 5.6e-9, 80 -> 3.6e-8.
+        self.baumgarte = float(baumgarte)
+        super().__init__(robot)
+
+    def dae(self, x, z, tau, d):
+        P = self.robot.params
+        s, sdot = x[0:6], x[6:12]
+        theta, p = s[0:3], s[3:6]
+        f = self.robot.constraint(theta, p)
+        phi = ca.horzcat(self.robot.phi_a(theta, p), self.robot.phi_p(theta, p))
+        minv = ca.vertcat(ca.DM.ones(3) / P.arm_inertia, ca.DM.ones(3) / P.platform_mass)
+        g_s = ca.vertcat(-P.arm_gravity * ca.cos(theta), 0.0, 0.0, P.platform_mass * P.g)
+        q = ca.vertcat(tau - d, ca.DM.zeros(3)) - g_s
+        sddot = minv * (q - phi.T @ z)
+        phidot_sdot = ca.jtimes(phi @ sdot, s, sdot)
+        w = self.baumgarte
+        alg = phi @ sddot + phidot_sdot + 2.0 * w * (phi @ sdot) + w**2 * f
+        return ca.vertcat(sdot, sddot), alg
+
+    def platform(self, x, z):
+        return x[3:6]
+
+    def initial(self, theta0, dtheta0, tau0=None, d0=None):
+        theta0 = np.asarray(theta0, float).ravel()
+        dtheta0 = np.asarray(dtheta0, float).ravel()
+        p0 = self.robot.forward_kinematics(theta0)
+        J = np.asarray(self.robot.reduced(theta0, dtheta0, p0)[3])
+        x0 = np.concatenate([theta0, p0, dtheta0, J @ dtheta0])
+        tau0 = np.zeros(3) if tau0 is None else np.asarray(tau0, float).ravel()
+        d0 = np.zeros(3) if d0 is None else np.asarray(d0, float).ravel()
+        # alg is affine in lambda: solve it exactly.
+        lam = ca.SX.sym("lam", 3)
+        res = self.alg(x0, lam, tau0, d0)
+        A = ca.Function("A", [lam], [ca.jacobian(res, lam)])(np.zeros(3))
+        b = np.asarray(ca.Function("b", [lam], [res])(np.zeros(3))).ravel()
+        return x0, -np.linalg.solve(np.asarray(A), b)
+
+
+FORMULATIONS: dict[str, type[Formulation]] = {"reduced": ReducedDAE, "lagrange": LagrangeDAE}
+
+
+def make_formulation(name: str, robot: DeltaRobot) -> Formulation:
+    try:
+        return FORMULATIONS[name](robot)
+    except KeyError:
+        raise ValueError(f"formulation: unknown {name!r}, expected one of {', '.join(FORMULATIONS)}") from None
+
+
+@dataclass(frozen=True)
+class IntegratorOptions:
+    """IDAS settings shared by open- and closed-loop runs."""
+
+    reltol: float = 1e-8
+    abstol: float = 1e-10
+    max_num_steps: int = 100_000  # per output interval (IDAS counts per call to IDASolve)
+
+    def __post_init__(self) -> None:
+        for name in ("reltol", "abstol"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and 0.0 < v < 1.0):
+                raise ValueError(f"{name}: expected a tolerance in (0, 1), got {v!r}")
+        if int(self.max_num_steps) < 1:
+            raise ValueError(f"max_num_steps: expected >= 1, got {self.max_num_steps!r}")
+
+    def casadi(self) -> dict:
+        return {
+            "abstol": self.abstol,
+            "reltol": self.reltol,
+            "max_num_steps": int(self.max_num_steps),
+            "calc_ic": True,  # IDAS derives consistent xdot0; CasADi otherwise starts from xdot = 0
+        }

@@ -1,0 +1,76 @@
+"""Joint-torque disturbances d_a(t) (N m), unknown to every controller (design.md Sec. 4).
+
+All shapes are one parametric CasADi expression, so switching between none, the
+paper's profile and a random draw changes parameters, never the graph:
+
+    d(t) = s_paper * paper(t) + sum_k a_jk sin(w_jk t + phi_jk)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+N_MODES = 6  # sinusoids per joint in the random disturbance
+RANDOM_BAND = (0.5, 10.0)  # rad/s, band of the random disturbance
+RANDOM_RMS = 0.1  # N m, RMS per joint of the random disturbance at scale 1
+N_PARAMS = 1 + 3 * 3 * N_MODES
+
+
+def paper_disturbance(t: ca.SX) -> ca.SX:
+    """The project's reconstruction of the paper's Fig. 4 (design.md Sec. 4), N m."""
+    step = ca.if_else(t >= 2.0, 1.0, 0.0)
+    return ca.vertcat(0.2 * ca.sin(5 * t) + 0.1 * step, 0.15 * ca.cos(3 * t), 0.1 * ca.sin(7 * t + 1))
+
+
+def disturbance_expr(t: ca.SX, q: ca.SX) -> ca.SX:
+    """d(t) (3,) N m for the parameter vector q (N_PARAMS,) laid out as DisturbanceSpec.vector()."""
+    n = 3 * N_MODES
+    amp = ca.reshape(q[1 : 1 + n], 3, N_MODES)
+    w = ca.reshape(q[1 + n : 1 + 2 * n], 3, N_MODES)
+    ph = ca.reshape(q[1 + 2 * n : 1 + 3 * n], 3, N_MODES)
+    rand = ca.sum2(amp * ca.sin(w * t + ph))
+    return q[0] * paper_disturbance(t) + rand
+
+
+DISTURBANCE_KINDS = ("none", "paper", "random")
+
+
+@dataclass(frozen=True)
+class DisturbanceSpec:
+    """kind: none | paper | random; scale multiplies the amplitude; seed draws the random one."""
+
+    kind: str = "none"
+    scale: float = 1.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.kind not in DISTURBANCE_KINDS:
+            raise ValueError(f"disturbance: unknown {self.kind!r}, expected one of {', '.join(DISTURBANCE_KINDS)}")
+        if not (np.isfinite(self.scale) and self.scale >= 0.0):
+            raise ValueError(f"disturbance scale: expected a finite number >= 0, got {self.scale!r}")
+
+    def vector(self) -> np.ndarray:
+        q = np.zeros(N_PARAMS)
+        n = 3 * N_MODES
+        if self.kind == "paper":
+            q[0] = self.scale
+        elif self.kind == "random":
+            rng = np.random.default_rng(self.seed)
+            amp = rng.standard_normal((3, N_MODES))
+            # RMS of sum a_k sin(.) is sqrt(sum a_k^2 / 2).
+            amp *= self.scale * RANDOM_RMS / np.sqrt(0.5 * np.sum(amp**2, axis=1, keepdims=True))
+            w = rng.uniform(*RANDOM_BAND, size=(3, N_MODES))
+            ph = rng.uniform(0.0, 2 * np.pi, size=(3, N_MODES))
+            # column-major, as ca.reshape reads it
+            q[1 : 1 + n] = amp.ravel(order="F")
+            q[1 + n : 1 + 2 * n] = w.ravel(order="F")
+            q[1 + 2 * n :] = ph.ravel(order="F")
+        return q
+
+
+_t = ca.SX.sym("t")
+_q = ca.SX.sym("q", N_PARAMS)
+disturbance = ca.Function("disturbance", [_t, _q], [disturbance_expr(_t, _q)], ["t", "q"], ["d"])

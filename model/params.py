@@ -1,0 +1,136 @@
+"""Physical parameters of the 3-DOF Delta robot (paper Sec. 4, design.md Sec. 1)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import tempfile
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+ALPHA = (0.0, 2.0 * math.pi / 3.0, 4.0 * math.pi / 3.0)  # rad, arm directions (fixed)
+
+
+class ParamsError(ValueError):
+    """A parameter set that is not physical; the message names the field."""
+
+
+@dataclass(frozen=True)
+class DeltaParams:
+    """Paper values; `I_ly` defaults to a uniform rod about its end, m1 L1^2 / 3.
+
+    The forearm pair mass m2 is lumped as m_b = m2 / 2 at B_i (into the arm
+    inertia) and at E_i (into the platform), as in the paper.
+    """
+
+    g: float = 9.81  # m/s^2
+    m1: float = 0.416  # kg, upper arm, centre of mass at L1/2
+    m2: float = 0.39  # kg, forearm pair
+    mp: float = 0.3  # kg, platform
+    R: float = 0.266  # m, base radius
+    r: float = 0.04  # m, platform radius
+    L1: float = 0.3  # m, upper arm
+    L2: float = 0.8  # m, forearm
+    I_ly: float | None = None  # kg m^2, arm inertia about its axis; None: m1 L1^2 / 3
+    m_load: float = 0.0  # kg, payload on the platform
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.name == "I_ly" and v is None:
+                continue
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                raise ParamsError(f"{f.name}: expected a number, got {v!r}")
+            if not math.isfinite(v):
+                raise ParamsError(f"{f.name}: expected a finite number, got {v!r}")
+            object.__setattr__(self, f.name, float(v))
+        for name in ("g", "m1", "m2", "mp", "R", "r", "L1", "L2"):
+            if getattr(self, name) <= 0.0:
+                raise ParamsError(f"{name}: must be > 0, got {getattr(self, name)!r}")
+        if self.m_load < 0.0:
+            raise ParamsError(f"m_load: must be >= 0, got {self.m_load!r}")
+        if self.I_ly is None:
+            object.__setattr__(self, "I_ly", self.m1 * self.L1**2 / 3.0)
+        elif self.I_ly <= 0.0:
+            raise ParamsError(f"I_ly: must be > 0, got {self.I_ly!r}")
+        if self.R <= self.r:
+            raise ParamsError(f"R: base radius must exceed platform radius r={self.r}, got R={self.R}")
+        # With |theta| < pi/2 the elbow B_i lies between R - r and R - r + L1 from
+        # the axis (in the reduced geometry); the forearm must reach past R - r.
+        if self.L2 <= self.R - self.r:
+            raise ParamsError(
+                f"L2: geometry cannot be assembled, forearm L2={self.L2} must exceed R - r = {self.R - self.r}"
+            )
+
+    # Derived quantities used by the model (all SI).
+    @property
+    def m_b(self) -> float:
+        """kg, forearm mass lumped at each of B_i and E_i."""
+        return 0.5 * self.m2
+
+    @property
+    def arm_inertia(self) -> float:
+        """kg m^2, I_ly + m_b L1^2: one diagonal entry of M for theta."""
+        return float(self.I_ly) + self.m_b * self.L1**2
+
+    @property
+    def platform_mass(self) -> float:
+        """kg, mp + 3 m_b + m_load: one diagonal entry of M for p."""
+        return self.mp + 3.0 * self.m_b + self.m_load
+
+    @property
+    def arm_gravity(self) -> float:
+        """N m, g L1 (m1/2 + m_b): amplitude of the arm gravity torque."""
+        return self.g * self.L1 * (0.5 * self.m1 + self.m_b)
+
+    def to_dict(self) -> dict[str, float]:
+        return {f.name: float(getattr(self, f.name)) for f in fields(self)}
+
+    @classmethod
+    def from_dict(cls, data: Any, source: str = "parameters") -> DeltaParams:
+        if data is None:
+            data = {}
+        if not isinstance(data, dict):
+            raise ParamsError(f"{source}: expected a mapping of parameter names to numbers")
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(map(str, data)) - known)
+        if unknown:
+            raise ParamsError(f"{unknown[0]}: unknown parameter in {source} (known: {', '.join(sorted(known))})")
+        return cls(**data)
+
+    @classmethod
+    def from_yaml(cls, path: str | os.PathLike[str]) -> DeltaParams:
+        path = Path(path)
+        try:
+            data = yaml.safe_load(path.read_text())
+        except OSError as exc:
+            raise ParamsError(f"{path}: cannot read ({exc.strerror})") from None
+        except yaml.YAMLError as exc:
+            raise ParamsError(f"{path}: not valid YAML ({exc.__class__.__name__})") from None
+        return cls.from_dict(data, source=str(path))
+
+    def to_yaml(self, path: str | os.PathLike[str]) -> None:
+        write_text_atomic(Path(path), yaml.safe_dump(self.to_dict(), sort_keys=False))
+
+    def replace(self, **changes: float) -> DeltaParams:
+        return dataclasses.replace(self, **changes)
+
+
+def write_text_atomic(path: Path, text: str) -> None:
+    """Write via a temporary file in the same folder, then rename: no half-written file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise

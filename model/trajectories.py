@@ -1,0 +1,65 @@
+"""Reference trajectories: platform paths p_d(t) and joint references by exact AD."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from .robot import DeltaRobot, UnreachableError
+
+
+def _figure8(t: ca.SX) -> ca.SX:
+    """Paper Sec. 4: period pi s."""
+    return ca.vertcat(0.1 + 0.2 * ca.cos(2 * t), 0.1 + 0.2 * ca.cos(2 * t) * ca.sin(2 * t), -0.7)
+
+
+def _circle(t: ca.SX) -> ca.SX:
+    """A 0.15 m circle about the axis at z = -0.7 m, period pi s."""
+    return ca.vertcat(0.15 * ca.cos(2 * t), 0.15 * ca.sin(2 * t), -0.7)
+
+
+TRAJECTORIES: dict[str, Callable[[ca.SX], ca.SX]] = {"figure8": _figure8, "circle": _circle}
+HOME = np.array([0.0, 0.0, -0.7])  # m, start pose (design.md Sec. 3)
+
+
+def check_trajectory(name: str) -> str:
+    if name not in TRAJECTORIES:
+        raise ValueError(f"trajectory: unknown {name!r}, expected one of {', '.join(TRAJECTORIES)}")
+    return name
+
+
+@dataclass(frozen=True)
+class Reference:
+    """`cartesian(t) -> p, dp, ddp` (m, m/s, m/s^2) and `joint(t) -> theta, dtheta, ddtheta`
+    (rad, rad/s, rad/s^2), CasADi Functions of scalar t; derivatives are exact (AD in t)."""
+
+    name: str
+    cartesian: ca.Function
+    joint: ca.Function
+
+    def check_reachable(self, robot: DeltaRobot, duration: float, samples_per_s: int = 200) -> None:
+        """Raise UnreachableError if the path leaves the workspace on [0, duration]."""
+        ts = np.linspace(0.0, duration, max(2, int(duration * samples_per_s) + 1))
+        P = np.asarray(self.cartesian.map(len(ts))(ts)[0]).T
+        for tk, pk in zip(ts, P):
+            try:
+                robot.inverse_kinematics(pk)
+            except UnreachableError as exc:
+                raise UnreachableError(f"trajectory {self.name!r} at t = {tk:.3f} s: {exc}") from None
+
+
+def make_reference(name: str, robot: DeltaRobot) -> Reference:
+    path = TRAJECTORIES[check_trajectory(name)]
+    t = ca.SX.sym("t")
+    p = path(t)
+    dp = ca.jacobian(p, t)
+    ddp = ca.jacobian(dp, t)
+    th = robot.ik(p)[0]
+    dth = ca.jacobian(th, t)
+    ddth = ca.jacobian(dth, t)
+    cart = ca.Function("p_ref", [t], [p, dp, ddp], ["t"], ["p", "dp", "ddp"])
+    joint = ca.Function("theta_ref", [t], [th, dth, ddth], ["t"], ["theta", "dtheta", "ddtheta"])
+    return Reference(name, cart, joint)
