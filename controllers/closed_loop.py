@@ -19,7 +19,7 @@ import casadi as ca
 import numpy as np
 
 from model import DeltaParams, DeltaRobot
-from model.dae import IntegratorOptions, make_formulation
+from model.dae import IntegratorOptions, make_formulation, make_integrator
 from model.disturbances import N_PARAMS, disturbance
 from model.scenarios import Scenario, get_scenario
 from model.trajectories import HOME, make_reference
@@ -106,8 +106,7 @@ class ClosedLoop:
             else:
                 n = int(round(duration / dt))
                 grid = list(np.linspace(0.0, duration, n + 1)[1:])
-            opts = self.options.casadi()
-            F = ca.integrator(f"cl_{self.controller.replace('-', '_')}", "idas", self._dae, 0.0, grid, opts)
+            F = make_integrator(f"cl_{self.controller.replace('-', '_')}", self._dae, grid, self.options)
             self._integrators[key] = F
         return F
 

@@ -90,9 +90,14 @@ class SimResult(CostResult):
         e = self.err
         late = self.t >= SETTLE_AFTER - 1e-12
         conv = [convergence_time(self.t, e[:, j]) for j in range(3)]
-        dur = self.t[-1] - self.t[late][0] if late.sum() > 1 else np.nan
-        tv = np.sum(np.abs(np.diff(self.tau[late], axis=0)), axis=0) / dur if late.sum() > 1 else np.full(3, np.nan)
         cart = np.linalg.norm(self.p - self.p_ref, axis=1)
+        nan3 = np.full(3, np.nan)
+        if late.sum() > 1:  # runs shorter than 1 s have no settled window
+            tv = np.sum(np.abs(np.diff(self.tau[late], axis=0)), axis=0) / (self.t[-1] - self.t[late][0])
+            rms_e, max_e = np.sqrt(np.mean(e[late] ** 2, axis=0)), np.max(np.abs(e[late]), axis=0)
+            rms_tau, cart_late = np.sqrt(np.mean(self.tau[late] ** 2, axis=0)), np.sqrt(np.mean(cart[late] ** 2))
+        else:
+            tv, rms_e, max_e, rms_tau, cart_late = nan3, nan3, nan3, nan3, np.nan
         df = pd.DataFrame({
             "controller": self.meta["controller"],
             "scenario": self.meta["scenario"],
@@ -101,13 +106,14 @@ class SimResult(CostResult):
             "iae": self.iae,
             "itae": self.itae,
             "effort": self.effort,
-            "rms_err_after_1s": np.sqrt(np.mean(e[late] ** 2, axis=0)),
-            "max_err_after_1s": np.max(np.abs(e[late]), axis=0),
+            "rms_err_after_1s": rms_e,
+            "max_err_after_1s": max_e,
             "convergence_time": conv,
             "peak_tau": np.maximum(np.max(np.abs(self.tau_cmd), axis=0), np.abs(self.tau0)),
-            "rms_tau_after_1s": np.sqrt(np.mean(self.tau[late] ** 2, axis=0)),
+            "rms_tau_after_1s": rms_tau,
             "chattering": tv,
             "cart_rms_mm": 1e3 * np.sqrt(np.mean(cart**2)),
+            "cart_rms_after_1s_mm": 1e3 * cart_late,
         })
         return df
 

@@ -8,7 +8,7 @@ import casadi as ca
 import numpy as np
 import pandas as pd
 
-from .dae import Formulation, IntegratorOptions
+from .dae import Formulation, IntegratorOptions, make_integrator
 from .robot import SINGULAR_COND
 
 
@@ -73,7 +73,7 @@ def simulate_open_loop(
         raise ValueError(f"duration: expected > 0 s, got {duration!r}")
     if not (np.isfinite(dt) and 0 < dt <= duration):
         raise ValueError(f"dt: expected 0 < dt <= duration, got {dt!r}")
-    options = options or IntegratorOptions()
+    options = options or IntegratorOptions(jit=False)  # one-off runs: compiling would not pay
     n = int(round(duration / dt))
     chunk = max(1, min(chunk, n))
     t = ca.SX.sym("t")
@@ -86,7 +86,7 @@ def simulate_open_loop(
     ode, alg = form.dae(x, z, tau_e, d_e)
     dae = {"t": t, "x": x, "z": z, "p": t_off, "ode": ode, "alg": alg}
     grid = np.arange(1, chunk + 1) * dt
-    F = ca.integrator("open_loop", "idas", dae, 0.0, grid, options.casadi())
+    F = make_integrator("open_loop", dae, list(grid), options)
 
     t0v = 0.0
     tau0 = np.asarray(tau(0.0)).ravel() if tau is not None else None

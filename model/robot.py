@@ -152,11 +152,16 @@ class DeltaRobot:
         th, disc = self.ik(p)
         disc = np.asarray(disc).ravel()
         th = np.asarray(th).ravel()
+        where = f"platform point ({p[0]:.6g}, {p[1]:.6g}, {p[2]:.6g}) m"
         for i in range(3):
-            if not disc[i] >= 0.0 or p[2] >= 0.0:
+            if p[2] >= 0.0:
+                raise UnreachableError(f"{where} is unreachable for arm {i + 1} (the platform must be below the base)")
+            if not disc[i] >= 0.0:
+                raise UnreachableError(f"{where} is unreachable for arm {i + 1} (out of the forearm's reach)")
+            if not abs(th[i]) < 0.5 * math.pi:
                 raise UnreachableError(
-                    f"platform point ({p[0]:.6g}, {p[1]:.6g}, {p[2]:.6g}) m is unreachable for arm {i + 1}"
-                    + (" (the platform must be below the base, z < 0)" if p[2] >= 0.0 else "")
+                    f"{where} is unreachable for arm {i + 1} on the working branch |theta| < pi/2 "
+                    f"(needs theta = {th[i]:.4f} rad)"
                 )
         return th
 

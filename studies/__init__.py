@@ -1,0 +1,1 @@
+"""Commands: simulate, paper reproduction, benchmark; pandas tables and plots."""

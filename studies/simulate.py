@@ -1,0 +1,96 @@
+"""`python -m studies.simulate`: one closed-loop run, its metrics table, CSV and plot."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from controllers import get_controller
+from controllers.closed_loop import ClosedLoop
+from controllers.results import SimResult
+from model import DeltaParams, DeltaRobot
+from model.dae import FORMULATIONS
+from model.params import write_text_atomic
+from model.scenarios import get_scenario
+from model.trajectories import make_reference
+from tuning.cli import ArgumentParser, add_run_options, controller_arg, parse_scenario, run_cli
+from tuning.gains_io import load_gains
+
+
+def format_metrics(df: pd.DataFrame) -> str:
+    """A metrics table a person can read; NaN convergence prints as 'never'."""
+    out = df.copy()
+    if "convergence_time" in out:
+        out["convergence_time"] = [("never" if not np.isfinite(v) else f"{v:.3f}") for v in out["convergence_time"]]
+    with pd.option_context("display.width", 200, "display.max_columns", 50, "display.float_format", "{:.4g}".format):
+        return out.to_string(index=False)
+
+
+def simulate(
+    controller: str,
+    scenario: int,
+    gains_path: str | None = None,
+    params: DeltaParams | None = None,
+    trajectory: str = "figure8",
+    start: str = "home",
+    disturbance: str = "scenario",
+    seed: int | None = None,
+    disturbance_scale: float = 1.0,
+    duration: float = 10.0,
+    dt: float = 1e-3,
+    formulation: str = "reduced",
+) -> SimResult:
+    """The run `studies.simulate` makes, for other commands and tests to reuse."""
+    get_controller(controller)
+    if not (np.isfinite(duration) and duration > 0):
+        raise ValueError(f"--duration: expected a positive number of seconds, got {duration!r}")
+    if not (np.isfinite(dt) and 0 < dt <= duration):
+        raise ValueError(f"--dt: expected 0 < dt <= duration, got {dt!r}")
+    if formulation not in FORMULATIONS:
+        raise ValueError(f"--formulation: expected one of {', '.join(FORMULATIONS)}, got {formulation!r}")
+    gains = None
+    if gains_path is not None:
+        gains = load_gains(gains_path, controller=controller).gains
+    params = params or DeltaParams()
+    sc = get_scenario(scenario, disturbance, seed=seed or 0, scale=disturbance_scale)
+    make_reference(trajectory, DeltaRobot(params)).check_reachable(DeltaRobot(params), duration)
+    loop = ClosedLoop(controller, params=params, formulation=formulation, trajectory=trajectory)
+    return loop.run(gains, sc, start=start, duration=duration, dt=dt)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = ArgumentParser(prog="python -m studies.simulate", description=__doc__)
+    controller_arg(ap)
+    ap.add_argument("--scenario", type=parse_scenario, default=1, help="scenario number (1, 2)")
+    ap.add_argument("--gains", help="gains YAML (as exported by tuning.search)")
+    ap.add_argument("--params", help="plant parameters YAML (DeltaParams); default: the paper's")
+    add_run_options(ap)
+    ap.add_argument("--duration", type=float, default=10.0, help="horizon [s]")
+    ap.add_argument("--dt", type=float, default=1e-3, help="output step [s]")
+    ap.add_argument("--formulation", default="reduced", choices=sorted(FORMULATIONS))
+    ap.add_argument("--csv", help="write the time series here")
+    ap.add_argument("--plot", help="write a PNG figure here")
+    a = ap.parse_args(argv)
+    params = DeltaParams.from_yaml(a.params) if a.params else None
+    res = simulate(
+        a.controller, a.scenario, a.gains, params, a.trajectory, a.start, a.disturbance, a.seed,
+        a.disturbance_scale, a.duration, a.dt, a.formulation,
+    )
+    print(f"{a.controller}, scenario {a.scenario}, start {a.start}, {a.trajectory}, {a.duration:g} s")
+    print(format_metrics(res.metrics()))
+    if a.csv:
+        write_text_atomic(Path(a.csv), res.to_pandas().to_csv(index=False, float_format="%.10g"))
+        print(f"csv: {a.csv}")
+    if a.plot:
+        from .plots import plot_run
+
+        plot_run(res, a.plot)
+        print(f"plot: {a.plot}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(run_cli(main))

@@ -1,0 +1,125 @@
+import math
+
+import numpy as np
+import pytest
+from scipy.integrate import simpson
+
+from controllers import PDGains
+from controllers.closed_loop import ClosedLoop
+from controllers.results import convergence_time
+from model.dae import IntegratorOptions
+from model.scenarios import get_scenario
+
+
+@pytest.fixture(scope="module")
+def bsmc_runs(loops):
+    return {sc: loops["bsmc"].run(scenario=sc, dt=1e-3) for sc in (1, 2)}
+
+
+@pytest.mark.parametrize("sc", [1, 2])
+def test_bsmc_paper_convergence_times(bsmc_runs, sc):
+    m = bsmc_runs[sc].metrics()
+    t = m["convergence_time"].to_numpy()
+    assert abs(t[0] - 0.11) <= 0.02
+    assert abs(t[1] - 0.6) <= 0.1 and abs(t[2] - 0.6) <= 0.1
+
+
+def test_bsmc_t0_torque_spike(bsmc_runs, loops):
+    # design.md Sec. 5: eq. (36) about (-6370, 1522, 2720), the variant about (-121, 34, 36)
+    np.testing.assert_allclose(bsmc_runs[1].tau[0], [-6370, 1522, 2720], rtol=2e-3)
+    lyap = loops["bsmc-lyap"].run(scenario=1, duration=0.01, dt=1e-3)
+    np.testing.assert_allclose(lyap.tau[0], [-121, 34, 36], rtol=2e-2)
+    # peak metrics include t = 0
+    assert bsmc_runs[1].metrics()["peak_tau"].iloc[0] == pytest.approx(6370.25, rel=1e-4)
+
+
+def test_reduced_and_lagrange_closed_loops_agree():
+    a = ClosedLoop("bsmc", formulation="reduced", options=IntegratorOptions(reltol=1e-9, abstol=1e-11))
+    b = ClosedLoop("bsmc", formulation="lagrange", options=IntegratorOptions(reltol=1e-9, abstol=1e-11))
+    ra = a.run(scenario=2, duration=2.0, dt=1e-3)
+    rb = b.run(scenario=2, duration=2.0, dt=1e-3)
+    assert np.max(np.abs(ra.theta - rb.theta)) <= 1e-6
+
+
+def test_default_tolerance_is_within_1e5_of_tight_run(bsmc_runs):
+    tight = ClosedLoop("bsmc", options=IntegratorOptions(reltol=1e-10, abstol=1e-12))
+    ref = tight.run(scenario=2, dt=1e-3)  # must succeed: the check on the IK trap
+    assert np.max(np.abs(bsmc_runs[2].theta - ref.theta)) <= 1e-5
+
+
+def test_quadrature_ise_matches_simpson(loops):
+    res = loops["bsmc"].run(scenario=2, dt=1e-4)
+    e = res.err
+    for j in range(3):
+        ise = simpson(e[:, j] ** 2, x=res.t)
+        assert res.ise[j] == pytest.approx(ise, rel=1e-5)
+        assert res.iae[j] == pytest.approx(simpson(np.abs(e[:, j]), x=res.t), rel=1e-4)
+    eff = simpson(np.sum(res.tau**2, axis=1), x=res.t)
+    # the t = 0 spike decays within ~1 ms, which a 0.1 ms grid resolves only roughly
+    assert np.sum(res.effort) == pytest.approx(eff, rel=2e-2)
+
+
+def test_cost_only_run_matches_dense_run(loops, bsmc_runs):
+    c = loops["bsmc"].run(scenario=2)
+    np.testing.assert_allclose(c.ise, bsmc_runs[2].ise, rtol=1e-6)
+    assert c.cost("ise") == pytest.approx(float(np.sum(c.ise)))
+
+
+def test_scenario2_disturbance_matches_formula(bsmc_runs):
+    res = bsmc_runs[2]
+    t = res.t
+    d1 = 0.2 * np.sin(5 * t) + 0.1 * (t >= 2.0)
+    d2 = 0.15 * np.cos(3 * t)
+    d3 = 0.1 * np.sin(7 * t + 1)
+    np.testing.assert_allclose(res.d, np.c_[d1, d2, d3], atol=1e-15)
+    np.testing.assert_array_equal(bsmc_runs[1].d, 0.0)
+
+
+def test_disturbance_scale_and_random(loops):
+    half = get_scenario(2, scale=0.5)
+    r = loops["pd"].run(scenario=half, duration=1.0, dt=1e-2)
+    np.testing.assert_allclose(r.d[:, 1], 0.075 * np.cos(3 * r.t), atol=1e-15)
+    a = loops["pd"].run(scenario=get_scenario(2, "random", seed=3), duration=1.0, dt=1e-2)
+    b = loops["pd"].run(scenario=get_scenario(2, "random", seed=3), duration=1.0, dt=1e-2)
+    c = loops["pd"].run(scenario=get_scenario(2, "random", seed=4), duration=1.0, dt=1e-2)
+    np.testing.assert_array_equal(a.d, b.d)
+    assert np.max(np.abs(a.d - c.d)) > 1e-3
+
+
+def test_convergence_time_definition():
+    t = np.linspace(0, 1, 11)
+    e = np.array([0.1, 0.01, 0.001, 0.003, 0.001, 0, 0, 0, 0, 0, 0])
+    assert convergence_time(t, e) == pytest.approx(0.4)  # stays below 2 mrad from t = 0.4 on
+    assert math.isnan(convergence_time(t, np.full(11, 0.01)))
+    assert convergence_time(t, np.zeros(11)) == 0.0
+
+
+def test_weak_pd_never_converges(loops):
+    weak = PDGains(kp=(120.0,) * 3, kd=(12.0,) * 3)
+    m = loops["pd"].run(weak, scenario=1, dt=1e-3).metrics()
+    assert np.isnan(m["convergence_time"].to_numpy()[1:]).all()
+    bsp = loops["bsp"].run(scenario=2, dt=1e-3).metrics()
+    assert bsp["rms_err_after_1s"].min() > 1e-3  # backstepping keeps an error under the disturbance
+
+
+def test_bsmc_beats_pd_and_backstepping_in_scenario2(loops, bsmc_runs):
+    rms = {n: loops[n].run(scenario=2, dt=1e-3).metrics()["rms_err_after_1s"].max() for n in ("pd", "bsp")}
+    bsmc = bsmc_runs[2].metrics()["rms_err_after_1s"].max()
+    assert bsmc < rms["bsp"] / 3
+    assert bsmc < 1e-3 and rms["pd"] < 5e-3
+
+
+def test_excess_quadrature(loops):
+    c = loops["bsmc"].run(scenario=1, tau_limit=100.0)
+    assert np.all(c.excess > 0)
+    c = loops["bsmc"].run(scenario=1, tau_limit=1e4)
+    np.testing.assert_array_equal(c.excess, 0.0)
+
+
+def test_bad_run_inputs(loops):
+    with pytest.raises(ValueError, match="start"):
+        loops["pd"].run(start="moon")
+    with pytest.raises(ValueError, match="duration"):
+        loops["pd"].run(duration=-1.0)
+    with pytest.raises(ValueError, match="scenario: 99 does not exist"):
+        loops["pd"].run(scenario=99)

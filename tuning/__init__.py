@@ -1,0 +1,1 @@
+"""Optuna tuning of controller gains, and the gains YAML format."""

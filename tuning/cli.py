@@ -1,0 +1,71 @@
+"""Options every command shares (design.md Sec. 6), and the error contract of the CLIs.
+
+Exit codes: 0 success, 1 a run failed or was interrupted, 2 bad input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable
+
+from controllers import CONTROLLERS
+from controllers.closed_loop import START_POSES, SimulationError
+from model.disturbances import DISTURBANCE_KINDS
+from model.scenarios import SCENARIOS
+from model.trajectories import TRAJECTORIES
+
+
+def add_run_options(ap: argparse.ArgumentParser) -> None:
+    ap.add_argument("--trajectory", default="figure8", choices=sorted(TRAJECTORIES), help="reference path")
+    ap.add_argument("--start", default="home", choices=START_POSES,
+                    help="home: at rest at (0, 0, -0.7) m; reference: on the reference at t = 0")
+    ap.add_argument("--disturbance", default="scenario", choices=("scenario",) + DISTURBANCE_KINDS,
+                    help="replace the scenario's own joint-torque disturbance (scenario: keep it)")
+    ap.add_argument("--seed", type=int, default=None, help="seed (random disturbance, samplers)")
+    ap.add_argument("--disturbance-scale", type=float, default=1.0, help="amplitude scale of the disturbance")
+
+
+def controller_arg(ap: argparse.ArgumentParser, default: str = "bsmc") -> None:
+    ap.add_argument("--controller", default=default, choices=list(CONTROLLERS), help="control law")
+
+
+def scenario_choices() -> list[int]:
+    return sorted(SCENARIOS)
+
+
+def parse_scenario(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a scenario number, got {text!r}") from None
+    if n not in SCENARIOS:
+        raise argparse.ArgumentTypeError(
+            f"scenario {n} does not exist (expected one of {', '.join(map(str, scenario_choices()))})"
+        )
+    return n
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse that reports bad input in one line with exit code 2."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def run_cli(main: Callable[[list[str] | None], int], argv: list[str] | None = None) -> int:
+    """Map exceptions to one-line messages: bad input -> 2, failed run -> 1."""
+    try:
+        return main(argv)
+    except (ValueError, OSError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except SimulationError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 1
+    except Exception as exc:  # no raw traceback reaches the user
+        print(f"internal error: {exc.__class__.__name__}: {exc}", file=sys.stderr)
+        return 1

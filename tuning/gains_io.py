@@ -1,0 +1,93 @@
+"""The gains YAML: export (atomic, plain floats) and a validating loader.
+
+    controller: bsmc
+    gains: {mu: [..3], eta: [..3], c1: [..3], c2: [..3], phi: 1.0}
+    tuned: {scenarios: [2], cost: ise, ..., trial: 57, trials_complete: 200}
+    model: {...}   # the DeltaParams it was tuned on
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from controllers import CONTROLLERS, Gains, get_controller
+from model import DeltaParams
+from model.params import write_text_atomic
+
+TOP_KEYS = ("controller", "gains", "tuned", "model")
+
+
+class GainsFileError(ValueError):
+    """A gains YAML that does not validate; the message names the file and the field."""
+
+
+@dataclass
+class GainsFile:
+    controller: str
+    gains: Gains
+    tuned: dict[str, Any] = field(default_factory=dict)
+    model: DeltaParams | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        doc: dict[str, Any] = {"controller": self.controller, "gains": self.gains.to_dict()}
+        if self.tuned:
+            doc["tuned"] = _plain(self.tuned)
+        if self.model is not None:
+            doc["model"] = self.model.to_dict()
+        return doc
+
+    def write(self, path: str | os.PathLike[str]) -> Path:
+        path = Path(path)
+        write_text_atomic(path, yaml.safe_dump(self.to_dict(), sort_keys=False, default_flow_style=None))
+        return path
+
+
+def _plain(obj: Any) -> Any:
+    """numpy scalars and tuples to plain YAML types."""
+    if isinstance(obj, dict):
+        return {(k if isinstance(k, (str, int)) else str(k)): _plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_plain(v) for v in obj]
+    if hasattr(obj, "item") and callable(obj.item):
+        return obj.item()
+    return obj
+
+
+def load_gains(path: str | os.PathLike[str], controller: str | None = None) -> GainsFile:
+    """Load and validate; `controller` is the one the caller expects (None: any)."""
+    path = Path(path)
+    try:
+        doc = yaml.safe_load(path.read_text())
+    except OSError as exc:
+        raise GainsFileError(f"{path}: cannot read ({exc.strerror})") from None
+    except yaml.YAMLError as exc:
+        raise GainsFileError(f"{path}: not valid YAML ({exc.__class__.__name__})") from None
+    if not isinstance(doc, dict):
+        raise GainsFileError(f"{path}: expected a mapping with keys {', '.join(TOP_KEYS)}")
+    unknown = sorted(set(map(str, doc)) - set(TOP_KEYS))
+    if unknown:
+        raise GainsFileError(f"{path}: unknown key {unknown[0]!r} (expected {', '.join(TOP_KEYS)})")
+    name = doc.get("controller")
+    if name not in CONTROLLERS:
+        raise GainsFileError(f"{path}: controller: expected one of {', '.join(CONTROLLERS)}, got {name!r}")
+    if controller is not None and name != controller:
+        raise GainsFileError(f"{path}: controller: the file holds gains for {name!r}, not {controller!r}")
+    if "gains" not in doc:
+        raise GainsFileError(f"{path}: gains: missing")
+    try:
+        gains = get_controller(name).gains_cls.from_dict(doc["gains"], source="gains")
+    except ValueError as exc:
+        raise GainsFileError(f"{path}: gains: {exc}") from None
+    try:
+        model = DeltaParams.from_dict(doc["model"], source="model") if doc.get("model") is not None else None
+    except ValueError as exc:
+        raise GainsFileError(f"{path}: model: {exc}") from None
+    tuned = doc.get("tuned") or {}
+    if not isinstance(tuned, dict):
+        raise GainsFileError(f"{path}: tuned: expected a mapping")
+    return GainsFile(name, gains, tuned, model)
