@@ -163,6 +163,7 @@ class IntegratorOptions:
             "reltol": self.reltol,
             "max_num_steps": int(self.max_num_steps),
             "calc_ic": True,  # IDAS derives consistent xdot0; CasADi otherwise starts from xdot = 0
+            "disable_internal_warnings": True,  # failures raise SimulationError with the reason
         }
         if self.jit if jit is None else jit:
             # -O1: measured 1.1 s to compile and 7.2 ms per 10-s BSMC run, against

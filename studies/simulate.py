@@ -18,15 +18,12 @@ from model.scenarios import get_scenario
 from model.trajectories import make_reference
 from tuning.cli import ArgumentParser, add_run_options, controller_arg, parse_scenario, run_cli
 from tuning.gains_io import load_gains
+from tuning.tables import format_table
 
 
 def format_metrics(df: pd.DataFrame) -> str:
-    """A metrics table a person can read; NaN convergence prints as 'never'."""
-    out = df.copy()
-    if "convergence_time" in out:
-        out["convergence_time"] = [("never" if not np.isfinite(v) else f"{v:.3f}") for v in out["convergence_time"]]
-    with pd.option_context("display.width", 200, "display.max_columns", 50, "display.float_format", "{:.4g}".format):
-        return out.to_string(index=False)
+    """A metrics table a person can read; NaN (a joint that never converges) prints as 'never'."""
+    return format_table(df)
 
 
 def simulate(

@@ -5,7 +5,6 @@ import numpy as np
 import pytest
 
 from model import UnreachableError
-from model.params import ALPHA
 from model.trajectories import make_reference
 
 
@@ -45,16 +44,20 @@ def test_ik_fk_round_trip_along_figure_eight(robot):
 
 
 def test_ik_stable_where_half_angle_formula_is_not(robot):
-    """Arm 1 near t = 0 of the figure eight: C + A -> 0 in the textbook root."""
+    """Arm 1 near t = 1.3 ms of the figure eight, where C + A crosses zero (design.md Sec. 1)."""
     L1, L2, rr = 0.3, 0.8, 0.266 - 0.04
-    p = np.array([0.3, 0.1, -0.7])
-    u = math.cos(ALPHA[0]) * p[0] + math.sin(ALPHA[0]) * p[1]
-    v = -math.sin(ALPHA[0]) * p[0] + math.cos(ALPHA[0]) * p[1]
-    a = rr - u
-    A, B, C = 2 * a * L1, 2 * p[2] * L1, L2**2 - L1**2 - a**2 - v**2 - p[2] ** 2
-    assert abs(C + A) < 0.05 * abs(A)  # the cancelling denominator of the textbook root
-    th = robot.inverse_kinematics(p)
-    assert np.max(np.abs(np.asarray(robot.constraint(th, p)))) < 1e-14
+    worst_textbook = worst_ours = 0.0
+    for t in np.linspace(0.0012, 0.0015, 601):
+        p = np.array([0.1 + 0.2 * math.cos(2 * t), 0.1 + 0.2 * math.cos(2 * t) * math.sin(2 * t), -0.7])
+        a, v = rr - p[0], p[1]  # arm 1 lies along x (alpha_1 = 0)
+        A, B, C = 2 * a * L1, 2 * p[2] * L1, L2**2 - L1**2 - a**2 - v**2 - p[2] ** 2
+        textbook = 2 * math.atan((B + math.sqrt(A * A + B * B - C * C)) / (C + A))
+        th = robot.inverse_kinematics(p)
+        f1 = lambda x: abs(float(robot.constraint([x, th[1], th[2]], p)[0]))  # noqa: E731
+        worst_textbook = max(worst_textbook, f1(textbook))
+        worst_ours = max(worst_ours, f1(th[0]))
+    assert worst_ours < 1e-15
+    assert worst_textbook > 1e3 * worst_ours  # the trap is real: the textbook root loses digits here
 
 
 def test_unreachable_names_point_and_arm(robot):

@@ -1,0 +1,190 @@
+"""`python -m tuning.search`: tune a controller's gains with Optuna and export them to YAML.
+
+Re-running the same command continues the same study. Ctrl-C (or SIGTERM)
+stops after the running trial; a second Ctrl-C aborts it. Either way no trial
+is left RUNNING and the best gains so far are exported.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import optuna
+import pandas as pd
+from tqdm import tqdm
+
+from controllers import CONTROLLERS
+
+from .cli import ArgumentParser, add_run_options, parse_scenario, run_cli
+from .objective import COSTS, Objective, TrialFailed
+from .space import SPACES, gains_to_params, params_to_gains
+from .storage import DEFAULT_STORAGE, StorageError, check_storage, open_storage
+from .study import (
+    CONSTRAINT_AWARE,
+    MULTI_OBJECTIVE,
+    SAMPLERS,
+    GracefulStop,
+    best_trial,
+    config,
+    counts,
+    default_study_name,
+    derived_seed,
+    export,
+    make_sampler,
+    pareto_front,
+)
+from .tables import format_table
+
+
+def build_parser() -> ArgumentParser:
+    ap = ArgumentParser(prog="python -m tuning.search", description=__doc__.splitlines()[0])
+    ap.add_argument("--controller", default="bsmc", choices=list(CONTROLLERS), help="controller to tune")
+    ap.add_argument("--scenario", type=parse_scenario, nargs="+", required=True, help="one or more of 1 and 2")
+    ap.add_argument("--trials", type=int, default=200, help="new trials this command runs, in total")
+    ap.add_argument("--timeout", type=float, default=None, help="stop after this many seconds")
+    ap.add_argument("--sampler", choices=SAMPLERS, default=None,
+                    help="Optuna sampler (default tpe; nsga2 with --multi-objective)")
+    ap.add_argument("--cost", choices=COSTS, default="ise", help="tracking cost on e1")
+    ap.add_argument("--effort-weight", type=float, default=0.0,
+                    help="weight on control effort, normalised by the baseline's effort")
+    ap.add_argument("--max-torque", type=float, default=None,
+                    help="absolute peak |tau_cmd| limit in N m (default: the baseline's peak per joint)")
+    ap.add_argument("--multi-objective", action="store_true", help="one objective per scenario (Pareto front)")
+    ap.add_argument("--storage", default=DEFAULT_STORAGE,
+                    help=f"Optuna storage URL (default {DEFAULT_STORAGE}: a journal file safe for several processes)")
+    ap.add_argument("--study", default=None, help="study name (default derived, e.g. bsmc-s2-ise)")
+    ap.add_argument("--export", default=None, help="gains YAML to write (default runs/<study>.yaml)")
+    ap.add_argument("--no-summary", action="store_true", help="skip the baseline-against-best replay table")
+    add_run_options(ap)
+    return ap
+
+
+def summary_table(obj: Objective, gains_by_label: dict) -> pd.DataFrame:
+    rows = []
+    for label, gains in gains_by_label.items():
+        for s, res in obj.replay(gains).items():
+            m = res.metrics()
+            row = {"gains": label, "scenario": s, obj.cost: res.cost(obj.cost)}
+            for j in range(3):
+                row[f"conv{j + 1} [s]"] = float(m["convergence_time"].iloc[j])
+            for j in range(3):
+                row[f"rms{j + 1} [mrad]"] = 1e3 * float(m["rms_err_after_1s"].iloc[j])
+            for j in range(3):
+                row[f"peak{j + 1} [N m]"] = float(m["peak_tau"].iloc[j])
+            rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = build_parser().parse_args(argv)
+    # -------- validate everything before creating anything
+    if a.trials < 1:
+        raise ValueError(f"--trials: expected at least 1, got {a.trials}")
+    if a.timeout is not None and not a.timeout > 0:
+        raise ValueError(f"--timeout: expected a positive number of seconds, got {a.timeout}")
+    sampler_name = a.sampler or ("nsga2" if a.multi_objective else "tpe")
+    if a.multi_objective and sampler_name not in MULTI_OBJECTIVE:
+        raise ValueError(f"--multi-objective: sampler {sampler_name!r} is single-objective only "
+                         f"(use one of {', '.join(MULTI_OBJECTIVE)})")
+    scenarios = tuple(dict.fromkeys(a.scenario))
+    if a.multi_objective and len(scenarios) < 2:
+        raise ValueError("--multi-objective: needs two or more scenarios, one objective each")
+    obj = Objective(
+        a.controller, scenarios, a.cost, a.effort_weight, a.trajectory, a.start, a.disturbance,
+        seed=a.seed or 0, max_torque=a.max_torque,
+    )
+    study_name = a.study or default_study_name(obj, a.multi_objective)
+    export_path = Path(a.export) if a.export else Path("runs") / f"{study_name}.yaml"
+    check_storage(a.storage)
+    if export_path.is_dir():
+        raise ValueError(f"--export: {export_path} is a folder, expected a YAML file path")
+
+    optuna.logging.set_verbosity(optuna.logging.ERROR)  # failures are counted and kept in user attrs
+    storage = open_storage(a.storage)
+    directions = ["minimize"] * (len(scenarios) if a.multi_objective else 1)
+    cfg = config(obj, a.multi_objective)
+    try:
+        study = optuna.load_study(study_name=study_name, storage=storage)
+        old = study.user_attrs.get("config")
+        if old is not None and old != cfg:
+            diff = ", ".join(f"{k}: {old.get(k)!r} -> {v!r}" for k, v in cfg.items() if old.get(k) != v)
+            raise ValueError(f"--study: {study_name!r} was created for another objective ({diff}); "
+                             "choose another --study")
+    except KeyError:
+        study = optuna.create_study(study_name=study_name, storage=storage, directions=directions)
+        study.set_user_attr("config", cfg)
+    except StorageError:
+        raise
+    n_existing = len(study.get_trials(deepcopy=False))
+    study.sampler = make_sampler(sampler_name, derived_seed(a.seed, n_existing), a.multi_objective,
+                                 3 * len(SPACES[a.controller]))
+    study.set_user_attr("sampler", sampler_name)
+    if n_existing == 0:
+        study.enqueue_trial(gains_to_params(a.controller, obj.default_gains), user_attrs={"baseline": True})
+
+    print(f"study {study_name!r} in {a.storage}: {n_existing} trials so far; running {a.trials} more with "
+          f"{sampler_name} ({'uses' if sampler_name in CONSTRAINT_AWARE else 'ignores'} the torque constraint)")
+    stop = GracefulStop()
+
+    def progress(study: optuna.Study, trial: optuna.trial.FrozenTrial) -> None:
+        bar.update(1)
+        best = best_trial(study, a.multi_objective)
+        if best is not None:
+            bar.set_postfix_str(f"best {sum(best.values):.5g} (trial {best.number})", refresh=False)
+
+    def objective(trial: optuna.Trial):
+        try:
+            return obj(trial, a.multi_objective)
+        except TrialFailed:
+            if stop.aborted:
+                raise KeyboardInterrupt from None
+            raise
+
+    obj.baseline()  # build the loop and the baseline limits before the clock starts
+    bar = tqdm(total=a.trials, file=sys.stderr, unit="trial", mininterval=0.5, dynamic_ncols=True)
+    t0 = time.perf_counter()
+    interrupted = False
+    with stop:
+        try:
+            study.optimize(objective, n_trials=a.trials, timeout=a.timeout, catch=(TrialFailed,),
+                           callbacks=[progress, stop.callback], gc_after_trial=False)
+        except KeyboardInterrupt:
+            interrupted = True
+    bar.close()
+    wall = time.perf_counter() - t0
+    interrupted = interrupted or stop.requested
+
+    if stop.aborted:
+        print("aborted: the running trial was marked FAIL", file=sys.stderr)
+    elif interrupted:
+        print("stopped on request after the running trial", file=sys.stderr)
+    c = counts(study)
+    print(f"trials: {c['complete']} complete, {c['fail']} failed, {c['pruned']} pruned "
+          f"({len(study.trials)} in the study; this run {wall:.1f} s)")
+    best = best_trial(study, a.multi_objective)
+    if best is None:
+        print("no feasible trial yet: nothing exported")
+        return 1
+    export(export_path, study, best, obj, a.storage)
+    if a.multi_objective:
+        front = pareto_front(study)
+        print("Pareto front (feasible):")
+        print(format_table(pd.DataFrame(
+            [{"trial": t.number, **{f"value_s{s}": v for s, v in zip(scenarios, t.values, strict=True)}}
+             for t in front])))
+    if not (a.no_summary or stop.aborted):
+        base = obj.default_gains
+        table = summary_table(obj, {"baseline": base, f"best (trial {best.number})":
+                                    params_to_gains(a.controller, best.params)})
+        print(format_table(table))
+        lim = {s: np.round(obj.limit(s), 2).tolist() for s in scenarios}
+        print(f"peak-torque limit per joint [N m]: {lim}")
+    print(f"best value {sum(best.values):.6g} (trial {best.number}); gains: {export_path}")
+    return 1 if interrupted else 0
+
+
+if __name__ == "__main__":
+    sys.exit(run_cli(main))

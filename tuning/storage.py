@@ -1,0 +1,74 @@
+"""Optuna storages from a URL, checked before anything is created.
+
+- default: a journal file `runs/optuna-journal.log` (JournalStorage over a file,
+  safe for several processes, unlike SQLite);
+- `journal:PATH` or a path ending in `.log`: a journal file there;
+- `sqlite:///PATH`, `postgresql://...`: Optuna's RDB storage.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import optuna
+from optuna.storages import JournalStorage, RDBStorage
+from optuna.storages.journal import JournalFileBackend, JournalFileOpenLock
+
+DEFAULT_STORAGE = "journal:runs/optuna-journal.log"
+
+
+class StorageError(ValueError):
+    """A storage that cannot be reached or written; exit code 2."""
+
+
+def _check_writable_file(path: Path, what: str) -> None:
+    parent = path.parent if str(path.parent) else Path(".")
+    if path.exists():
+        if path.is_dir() or not os.access(path, os.W_OK):
+            raise StorageError(f"{what}: {path} is not a writable file")
+        return
+    probe = parent
+    while not probe.exists():  # the nearest existing ancestor must let us create the folders
+        probe = probe.parent
+    if not probe.is_dir() or not os.access(probe, os.W_OK | os.X_OK):
+        raise StorageError(f"{what}: cannot create {path} ({probe} is not writable)")
+
+
+def check_storage(url: str) -> None:
+    """Validate without creating anything."""
+    if url.startswith("journal:") or url.endswith(".log"):
+        _check_writable_file(Path(url.removeprefix("journal:")), "--storage")
+    elif url.startswith("sqlite:///"):
+        _check_writable_file(Path(url.removeprefix("sqlite:///")), "--storage")
+    elif url.startswith(("postgresql", "mysql")):
+        pass  # reachability is checked on open
+    else:
+        raise StorageError(
+            f"--storage: unsupported URL {url!r} (expected journal:PATH, PATH.log, sqlite:///PATH or postgresql://...)"
+        )
+
+
+def open_storage(url: str, heartbeat_interval: int | None = None, grace_period: int | None = None):
+    """Open (creating the file and its folder if needed) and return an Optuna storage."""
+    check_storage(url)
+    try:
+        if url.startswith("journal:") or url.endswith(".log"):
+            path = Path(url.removeprefix("journal:"))
+            path.parent.mkdir(parents=True, exist_ok=True)
+            return JournalStorage(JournalFileBackend(str(path), lock_obj=JournalFileOpenLock(str(path))))
+        if url.startswith("sqlite:///"):
+            Path(url.removeprefix("sqlite:///")).parent.mkdir(parents=True, exist_ok=True)
+        kw = {}
+        if heartbeat_interval:
+            kw = {"heartbeat_interval": heartbeat_interval, "grace_period": grace_period}
+        return RDBStorage(url, **kw)
+    except StorageError:
+        raise
+    except Exception as exc:  # sqlalchemy / driver errors: unreachable server, bad credentials
+        msg = str(exc).strip().splitlines()[0] if str(exc).strip() else exc.__class__.__name__
+        raise StorageError(f"--storage: cannot open {url!r}: {msg}") from None
+
+
+def study_names(storage) -> list[str]:
+    return [s.study_name for s in optuna.get_all_study_summaries(storage, include_best_trial=False)]

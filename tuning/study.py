@@ -1,0 +1,164 @@
+"""Study plumbing: names, samplers, resumption, graceful stop, export."""
+
+from __future__ import annotations
+
+import signal
+import sys
+import threading
+import warnings
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import optuna
+from optuna.trial import TrialState
+
+from controllers import Gains
+from model import DeltaParams
+
+from .gains_io import GainsFile
+from .objective import Objective
+from .space import params_to_gains
+
+SAMPLERS = ("tpe", "cmaes", "random", "nsga2")
+CONSTRAINT_AWARE = ("tpe", "nsga2")  # CMA-ES and random sample blind to constraints
+MULTI_OBJECTIVE = ("tpe", "nsga2", "random")
+
+
+def default_study_name(obj: Objective, multi_objective: bool) -> str:
+    name = f"{obj.controller}-s{'-'.join(map(str, obj.scenarios))}-{obj.cost}"
+    if obj.effort_weight:
+        name += f"-w{obj.effort_weight:g}"
+    if obj.max_torque is not None:
+        name += f"-max{obj.max_torque:g}"
+    if obj.trajectory != "figure8":
+        name += f"-{obj.trajectory}"
+    if obj.start != "home":
+        name += f"-{obj.start}"
+    if obj.disturbance != "scenario":
+        name += f"-{obj.disturbance}" + (f"{obj.seed}" if obj.disturbance == "random" else "")
+    return name + ("-mo" if multi_objective else "")
+
+
+def config(obj: Objective, multi_objective: bool) -> dict[str, Any]:
+    """What defines a study's objective; a resumed study must match it."""
+    return {
+        "controller": obj.controller, "scenarios": list(obj.scenarios), "cost": obj.cost,
+        "effort_weight": obj.effort_weight, "trajectory": obj.trajectory, "start": obj.start,
+        "disturbance": obj.disturbance, "seed_disturbance": obj.seed if obj.disturbance == "random" else None,
+        "max_torque": obj.max_torque, "multi_objective": multi_objective, "duration": obj.duration,
+    }
+
+
+def derived_seed(seed: int | None, n_existing: int, worker: int = 0) -> int | None:
+    """A sampler seed from the user's seed and the trials already in the study (and the worker)."""
+    if seed is None:
+        return None
+    return int(np.random.SeedSequence([int(seed), int(n_existing), int(worker)]).generate_state(1)[0])
+
+
+warnings.filterwarnings("ignore", message="Constraints have been set, but CmaEsSampler")
+
+
+def make_sampler(name: str, seed: int | None, multi_objective: bool, n_params: int) -> optuna.samplers.BaseSampler:
+    if name == "tpe":
+        return optuna.samplers.TPESampler(seed=seed, n_startup_trials=10, multivariate=True)
+    if name == "cmaes":
+        return optuna.samplers.CmaEsSampler(seed=seed, n_startup_trials=1, warn_independent_sampling=False)
+    if name == "random":
+        return optuna.samplers.RandomSampler(seed=seed)
+    if name == "nsga2":
+        return optuna.samplers.NSGAIISampler(seed=seed, population_size=max(8, min(50, 2 * n_params)))
+    raise ValueError(f"--sampler: expected one of {', '.join(SAMPLERS)}, got {name!r}")
+
+
+def feasible(t: optuna.trial.FrozenTrial) -> bool:
+    return all(v <= 0.0 for v in t.constraints.values())
+
+
+def best_trial(study: optuna.Study, multi_objective: bool) -> optuna.trial.FrozenTrial | None:
+    """The best feasible complete trial; for several objectives, the Pareto trial with the least sum."""
+    done = [t for t in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,)) if feasible(t)]
+    if not done:
+        return None
+    return min(done, key=lambda t: (sum(t.values), t.number))
+
+
+def pareto_front(study: optuna.Study) -> list[optuna.trial.FrozenTrial]:
+    done = [t for t in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,)) if feasible(t)]
+    front = []
+    for t in done:
+        v = np.asarray(t.values)
+        if not any(np.all(np.asarray(o.values) <= v) and np.any(np.asarray(o.values) < v) for o in done):
+            front.append(t)
+    return sorted(front, key=lambda t: t.values[0])
+
+
+def counts(study: optuna.Study) -> dict[str, int]:
+    trials = study.get_trials(deepcopy=False)
+    return {s.name.lower(): sum(t.state == s for t in trials) for s in
+            (TrialState.COMPLETE, TrialState.FAIL, TrialState.PRUNED, TrialState.RUNNING)}
+
+
+def effective_disturbance(obj: Objective) -> str | dict[int, str]:
+    """The disturbance each scenario ran with: one name, or a mapping if they differ."""
+    kinds = {s: obj.scenario(s).disturbance.kind for s in obj.scenarios}
+    return next(iter(kinds.values())) if len(set(kinds.values())) == 1 else kinds
+
+
+def export(
+    path, study: optuna.Study, trial: optuna.trial.FrozenTrial, obj: Objective, storage_url: str,
+    params: DeltaParams | None = None,
+) -> GainsFile:
+    gains: Gains = params_to_gains(obj.controller, trial.params)
+    tuned = {
+        "scenarios": list(obj.scenarios),
+        "cost": obj.cost,
+        "effort_weight": float(obj.effort_weight),
+        "value": float(sum(trial.values)),
+        "per_scenario": {int(s): float(trial.user_attrs[f"value_s{s}"]) for s in obj.scenarios},
+        "study": study.study_name,
+        "storage": storage_url,
+        "trajectory": obj.trajectory,
+        "start": obj.start,
+        "disturbance": effective_disturbance(obj),
+        "max_torque": obj.max_torque,
+        "trial": int(trial.number),
+        "trials_complete": counts(study)["complete"],
+    }
+    if obj.disturbance == "random":
+        tuned["disturbance_seed"] = int(obj.seed)
+    gf = GainsFile(obj.controller, gains, tuned, params or DeltaParams())
+    gf.write(path)
+    return gf
+
+
+@dataclass
+class GracefulStop:
+    """First SIGINT/SIGTERM: finish the running trial, then stop. Second: abort at once
+    (the running trial is marked FAIL by Optuna, which re-raises KeyboardInterrupt)."""
+
+    requested: bool = False
+    aborted: bool = False
+
+    def __enter__(self) -> GracefulStop:
+        self._old = {}
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._old[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for sig, h in self._old.items():
+            signal.signal(sig, h)
+
+    def _handle(self, signum, frame) -> None:
+        if self.requested:
+            self.aborted = True
+            raise KeyboardInterrupt
+        self.requested = True
+        print("\nstopping after the running trial (press Ctrl-C again to abort it)", file=sys.stderr, flush=True)
+
+    def callback(self, study: optuna.Study, trial: optuna.trial.FrozenTrial) -> None:
+        if self.requested:
+            study.stop()
