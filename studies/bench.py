@@ -52,6 +52,28 @@ def bench_runs(repeat: int, jit: bool) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def bench_build(repeat: int) -> pd.DataFrame:
+    """Graph build of the model and each DAE formulation, and of one closed-loop integrator."""
+    from model import DeltaRobot
+    from model.dae import LagrangeDAE, ReducedDAE
+
+    rows = []
+    robot = DeltaRobot()
+    rows.append({"what": "DeltaRobot (kinematics, Jacobians, reduced terms)",
+                 "median [ms]": 1e3 * timed(DeltaRobot, repeat)[0]})
+    for F in (ReducedDAE, LagrangeDAE):
+        rows.append({"what": f"{F.name} DAE Functions", "median [ms]": 1e3 * timed(lambda F=F: F(robot), repeat)[0]})
+    for form in ("reduced", "lagrange"):
+        for jit in (False, True):
+            def build(form=form, jit=jit):
+                loop = ClosedLoop("bsmc", formulation=form, options=IntegratorOptions(jit=jit))
+                loop.integrator(10.0)
+            n = 1 if jit else repeat
+            label = f"bsmc closed loop + IDAS, {form}, jit={jit}"
+            rows.append({"what": label, "median [ms]": 1e3 * timed(build, n)[0]})
+    return pd.DataFrame(rows)
+
+
 def bench_tuning(n_trials: int) -> pd.DataFrame:
     """Trials/s of a single-scenario BSMC study (scenario 2, TPE) on three storages."""
     obj = Objective("bsmc", (2,))
@@ -86,7 +108,9 @@ def main(argv: list[str] | None = None) -> int:
         raise ValueError("--repeat and --trials: expected at least 1")
     optuna.logging.set_verbosity(optuna.logging.ERROR)
 
-    print("closed-loop runs: 10 s, home start, default gains, no dense output", file=sys.stderr)
+    print("build times", file=sys.stderr)
+    print(format_table(bench_build(repeat)))
+    print("\nclosed-loop runs: 10 s, home start, default gains, no dense output", file=sys.stderr)
     runs = bench_runs(repeat, jit=True)
     if not a.no_interpreted:
         runs = pd.concat([runs, bench_runs(max(3, repeat // 3), jit=False)], ignore_index=True)

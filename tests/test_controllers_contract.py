@@ -68,3 +68,12 @@ def test_pd_from_the_reference_stays_close(loops):
     # PD has no feedforward, so it cannot track exactly; it stays within a few mrad
     res = loops["pd"].run(scenario=1, start="reference", duration=10.0, dt=1e-2)
     assert 1e-5 < np.max(np.abs(res.err)) < 5e-3
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_every_controller_runs_on_the_circle(name):
+    from controllers.closed_loop import ClosedLoop
+
+    res = ClosedLoop(name, trajectory="circle").run(scenario=2, duration=3.0, dt=1e-2)
+    m = res.metrics()
+    assert np.all(np.isfinite(res.theta)) and m["rms_err_after_1s"].max() < 1e-2

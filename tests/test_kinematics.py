@@ -92,8 +92,10 @@ def test_ad_jacobians_match_central_differences(robot, p):
     np.testing.assert_allclose(J, central_fd(robot.forward_kinematics, th), atol=1e-7)
 
 
-def test_theta_dd_matches_high_order_difference(robot):
-    ref = make_reference("figure8", robot)
+@pytest.mark.parametrize("name", ["figure8", "circle"])
+def test_theta_dd_matches_high_order_difference(robot, name):
+    ref = make_reference(name, robot)
+    ref.check_reachable(robot, math.pi)
     th = lambda t: np.asarray(ref.joint(t)[0]).ravel()  # noqa: E731
     h = 1e-3
     ts = np.r_[np.linspace(0.0, 0.05, 11), np.linspace(0.05, math.pi, 60)]
