@@ -8,8 +8,14 @@ rad/s, N m.
 
 from __future__ import annotations
 
+import atexit
+import os
+import shlex
 import shutil
+import sys
+import tempfile
 from dataclasses import dataclass
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
@@ -167,9 +173,31 @@ class IntegratorOptions:
         }
         if self.jit if jit is None else jit:
             # -O1: measured 1.1 s to compile and 7.2 ms per 10-s BSMC run, against
-            # 2.3 s and 7.2 ms at -O2, and 38 ms interpreted.
-            opts.update({"jit": True, "compiler": "shell", "jit_options": {"flags": ["-O1"], "verbose": False}})
+            # 2.3 s and 7.2 ms at -O2, and 38 ms interpreted. The compiler goes
+            # through jit_cache.py, which keeps the objects on disk.
+            opts.update({
+                "jit": True, "compiler": "shell", "jit_temp_suffix": False, "jit_cleanup": False,
+                "jit_options": {
+                    "cleanup": False,  # the folder goes at exit (_jit_dir); CasADi would race us
+                    "compiler": f"{shlex.quote(sys.executable)} {shlex.quote(str(JIT_CACHE_SCRIPT))} gcc",
+                    "flags": ["-O1"], "verbose": False, "directory": _jit_dir(),
+                },
+            })
         return opts
+
+
+JIT_CACHE_SCRIPT = Path(__file__).with_name("jit_cache.py")
+_JIT_ROOT: str | None = None
+
+
+def _jit_dir() -> str:
+    """A fresh folder per integrator for CasADi's generated source: its file name is fixed
+    (so the text, and the cache key, are reproducible) and must not clash."""
+    global _JIT_ROOT
+    if _JIT_ROOT is None or not os.path.isdir(_JIT_ROOT):
+        _JIT_ROOT = tempfile.mkdtemp(prefix="delta-jit-")
+        atexit.register(shutil.rmtree, _JIT_ROOT, True)
+    return tempfile.mkdtemp(dir=_JIT_ROOT) + os.sep
 
 
 def c_compiler_available() -> bool:
