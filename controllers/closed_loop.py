@@ -19,7 +19,7 @@ import casadi as ca
 import numpy as np
 
 from model import DeltaParams, DeltaRobot
-from model.dae import IntegratorOptions, make_formulation, make_integrator
+from model.dae import IntegratorOptions, compiled, make_formulation, make_integrator
 from model.disturbances import N_PARAMS, disturbance
 from model.scenarios import Scenario, get_scenario
 from model.trajectories import HOME, make_reference
@@ -93,6 +93,8 @@ class ClosedLoop:
             ["theta", "dtheta", "theta_ref", "tau", "tau_cmd", "platform", "platform_ref", "d"],
         )
         self._integrators: dict[tuple, ca.Function] = {}
+        self._outputs_fast: ca.Function | None = None  # compiled on the first dense run
+        self._outputs_maps: dict[int, ca.Function] = {}
         self.build_time = time.perf_counter() - t_build  # s, graph only; integrators are built on first use
 
     # ------------------------------------------------------------------ building
@@ -176,7 +178,12 @@ class ClosedLoop:
         Z = np.hstack([z0[:, None], np.asarray(out["zf"])])
         n = X.shape[1]
         tgrid = np.linspace(0.0, duration, n)
-        o = self.outputs.map(n)(tgrid, X, Z, np.repeat(p[:, None], n, axis=1))
+        omap = self._outputs_maps.get(n)
+        if omap is None:
+            if self._outputs_fast is None:
+                self._outputs_fast = compiled(self.outputs, self.options)
+            omap = self._outputs_maps[n] = self._outputs_fast.map(n)
+        o = omap(tgrid, X, Z, p)  # p broadcasts over the grid
         arr = [np.asarray(v).T for v in o]
         return SimResult(
             meta=meta, tau0=tau0, **quads,

@@ -136,7 +136,32 @@ class LagrangeDAE(Formulation):
         return x0, -np.linalg.solve(np.asarray(A), b)
 
 
-FORMULATIONS: dict[str, type[Formulation]] = {"reduced": ReducedDAE, "lagrange": LagrangeDAE}
+class ReducedODE(Formulation):
+    """The reduced model with p eliminated by closed-form forward kinematics: x = [theta, theta'] (6),
+    no algebraic states; integrated with CVODES. Same model as ReducedDAE, fewer unknowns
+    (a speed switch: measured 3.5 ms against 7.8 ms per 10-s BSMC run)."""
+
+    name = "ode"
+    nx = 6
+    nz = 0
+    i_theta = slice(0, 3)
+    i_dtheta = slice(3, 6)
+
+    def dae(self, x, z, tau, d):
+        theta, dtheta = x[0:3], x[3:6]
+        p = self.robot.fk(theta)
+        mbar, cbar, gbar, _ = self.robot.reduced(theta, dtheta, p)
+        return ca.vertcat(dtheta, ca.solve(mbar, tau - d - gbar - cbar)), ca.SX(0, 1)
+
+    def platform(self, x, z):
+        th = x[0:3]
+        return self.robot.fk(th) if isinstance(x, (ca.SX, ca.MX)) else np.asarray(self.robot.fk(th)).ravel()
+
+    def initial(self, theta0, dtheta0, tau0=None, d0=None):
+        return np.concatenate([np.asarray(theta0, float).ravel(), np.asarray(dtheta0, float).ravel()]), np.zeros(0)
+
+
+FORMULATIONS: dict[str, type[Formulation]] = {"reduced": ReducedDAE, "lagrange": LagrangeDAE, "ode": ReducedODE}
 
 
 def make_formulation(name: str, robot: DeltaRobot) -> Formulation:
@@ -204,12 +229,33 @@ def c_compiler_available() -> bool:
     return shutil.which("gcc") is not None
 
 
-def make_integrator(name: str, dae: dict, grid: list[float], options: IntegratorOptions) -> ca.Function:
-    """IDAS integrator on [0, grid[-1]] with outputs at grid; falls back to the
-    interpreted graph when JIT is off, there is no compiler, or compilation fails."""
+def compiled(f: ca.Function, options: IntegratorOptions) -> ca.Function:
+    """f compiled like the integrators (same cache), or f itself when that is off or fails."""
     if options.jit and c_compiler_available():
+        jit = {k: v for k, v in options.casadi(jit=True).items()
+               if k in ("jit", "compiler", "jit_temp_suffix", "jit_cleanup", "jit_options")}
         try:
-            return ca.integrator(name, "idas", dae, 0.0, grid, options.casadi(jit=True))
+            return ca.Function(f.name(), f.sx_in(), f.call(f.sx_in()), f.name_in(), f.name_out(), jit)
         except RuntimeError:
             pass
-    return ca.integrator(name, "idas", dae, 0.0, grid, options.casadi(jit=False))
+    return f
+
+
+def make_integrator(name: str, dae: dict, grid: list[float], options: IntegratorOptions) -> ca.Function:
+    """IDAS (CVODES when there are no algebraic states) on [0, grid[-1]] with outputs at
+    grid; falls back to the interpreted graph when JIT is off, there is no compiler, or
+    compilation fails."""
+    solver = "idas" if dae["z"].numel() > 0 else "cvodes"
+
+    def opts(jit: bool) -> dict:
+        o = options.casadi(jit=jit)
+        if solver == "cvodes":
+            o.pop("calc_ic")
+        return o
+
+    if options.jit and c_compiler_available():
+        try:
+            return ca.integrator(name, solver, dae, 0.0, grid, opts(True))
+        except RuntimeError:
+            pass
+    return ca.integrator(name, solver, dae, 0.0, grid, opts(False))

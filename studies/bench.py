@@ -6,6 +6,7 @@ Every figure is a median over repeated runs in this process, with the spread
 
 from __future__ import annotations
 
+import dataclasses
 import statistics
 import sys
 import tempfile
@@ -13,11 +14,12 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
 import optuna
 import pandas as pd
 
 from controllers import CONTROLLERS
-from controllers.closed_loop import ClosedLoop
+from controllers.closed_loop import DEFAULT_OPTIONS, ClosedLoop
 from model.dae import IntegratorOptions
 from tuning.cli import ArgumentParser, run_cli
 from tuning.objective import Objective, TrialFailed
@@ -37,17 +39,89 @@ def timed(fn: Callable[[], object], repeat: int) -> tuple[float, float, float]:
     return statistics.median(ts), min(ts), max(ts)
 
 
-def bench_runs(repeat: int, jit: bool) -> pd.DataFrame:
+def bench_runs(repeat: int, jit: bool, formulations: tuple[str, ...]) -> pd.DataFrame:
     rows = []
-    for name in CONTROLLERS:
-        t0 = time.perf_counter()
-        loop = ClosedLoop(name, options=IntegratorOptions(reltol=1e-6, abstol=1e-8, max_num_steps=200_000, jit=jit))
-        loop.integrator(10.0)
-        build = time.perf_counter() - t0
-        for s in (1, 2):
-            loop.run(scenario=s)  # warm
-            med, lo, hi = timed(lambda loop=loop, s=s: loop.run(scenario=s), repeat)
-            rows.append({"controller": name, "scenario": s, "jit": jit, "build [s]": build,
+    for form in formulations:
+        for name in CONTROLLERS:
+            t0 = time.perf_counter()
+            loop = ClosedLoop(name, formulation=form, options=dataclasses.replace(DEFAULT_OPTIONS, jit=jit))
+            loop.integrator(10.0)
+            build = time.perf_counter() - t0
+            for s in (1, 2):
+                loop.run(scenario=s)  # warm
+                med, lo, hi = timed(lambda loop=loop, s=s: loop.run(scenario=s), repeat)
+                rows.append({"formulation": form, "controller": name, "scenario": s, "jit": jit,
+                             "build [s]": build, "median [ms]": 1e3 * med, "min [ms]": 1e3 * lo,
+                             "max [ms]": 1e3 * hi})
+    return pd.DataFrame(rows)
+
+
+BASELINE_METHODS = ("BDF", "LSODA", "Radau")
+BASELINE_RTOLS = (1e-5, 1e-6, 1e-7, 1e-8, 1e-9)
+
+
+def bench_baseline(repeat: int, controllers: tuple[str, ...], scenarios: tuple[int, ...],
+                   methods: tuple[str, ...]) -> pd.DataFrame:
+    """Workbench against the NumPy + solve_ivp baseline at matched accuracy.
+
+    Accuracy: max |theta - theta_tight| on a 10 ms grid against the workbench at
+    reltol 1e-10. For each method the baseline gets the loosest rtol whose error is
+    no larger than the workbench's own at its default tolerances (the larger of the
+    reduced-DAE and ODE runs). `ratio` is baseline / workbench ode (the tuning
+    default); `ratio vs reduced` is baseline / workbench reduced DAE.
+    """
+    from studies.baselines.scipy_delta import NumpyDelta
+
+    nd = NumpyDelta()
+    rows = []
+    for name in controllers:
+        tight = ClosedLoop(name, options=IntegratorOptions(reltol=1e-10, abstol=1e-12))
+        loops = {f: ClosedLoop(name, formulation=f) for f in ("reduced", "ode")}
+        gains = tight.gains_cls().to_dict()
+        for s in scenarios:
+            ref = tight.run(scenario=s, dt=1e-2)
+            wb = {}
+            for f, loop in loops.items():
+                err = float(np.max(np.abs(loop.run(scenario=s, dt=1e-2).theta - ref.theta)))
+                loop.run(scenario=s)
+                wb[f] = (err, timed(lambda loop=loop, s=s: loop.run(scenario=s), max(repeat, 5)))
+            # the baseline must be as accurate as the less accurate of the two
+            wb_err = max(e for e, _ in wb.values())
+            for f, (err, t) in wb.items():
+                rows.append({"controller": name, "scenario": s, "implementation": f"workbench {f}",
+                             "rtol": loops[f].options.reltol, "max err [rad]": err,
+                             "median [ms]": 1e3 * t[0], "min [ms]": 1e3 * t[1], "max [ms]": 1e3 * t[2],
+                             "ratio": np.nan})
+            wb_t = wb["ode"][1]
+            for m in methods:
+                chosen = None
+                for rt in BASELINE_RTOLS:
+                    b = nd.simulate(name, gains, s, 10.0, t_eval=ref.t, method=m, rtol=rt, atol=rt * 1e-2)
+                    err = float(np.max(np.abs(b.theta - ref.theta))) if b.status == 0 else np.inf
+                    if err <= wb_err:
+                        chosen = (rt, err)
+                        break
+                if chosen is None:
+                    continue
+                rt, err = chosen
+                bt = timed(lambda m=m, rt=rt, s=s: nd.simulate(name, gains, s, 10.0, method=m, rtol=rt,
+                                                               atol=rt * 1e-2), repeat)
+                rows.append({"controller": name, "scenario": s, "implementation": f"scipy {m}", "rtol": rt,
+                             "max err [rad]": err, "median [ms]": 1e3 * bt[0], "min [ms]": 1e3 * bt[1],
+                             "max [ms]": 1e3 * bt[2], "ratio": bt[0] / wb_t[0],
+                             "ratio vs reduced": bt[0] / wb["reduced"][1][0]})
+    return pd.DataFrame(rows)
+
+
+def bench_scaling(repeat: int) -> pd.DataFrame:
+    """BSMC, scenario 2: time against horizon and output density."""
+    loop = ClosedLoop("bsmc")
+    rows = []
+    for T in (2.0, 10.0, 50.0):
+        for dt in (None, 1e-3):
+            loop.run(scenario=2, duration=T, dt=dt)
+            med, lo, hi = timed(lambda T=T, dt=dt: loop.run(scenario=2, duration=T, dt=dt), repeat)
+            rows.append({"horizon [s]": T, "output": "none" if dt is None else "1 kHz",
                          "median [ms]": 1e3 * med, "min [ms]": 1e3 * lo, "max [ms]": 1e3 * hi})
     return pd.DataFrame(rows)
 
@@ -101,6 +175,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeat", type=int, default=None, help="repeats per timing (default 15, quick 5)")
     ap.add_argument("--trials", type=int, default=None, help="trials per tuning benchmark (default 200, quick 40)")
     ap.add_argument("--no-interpreted", action="store_true", help="skip the interpreted (no-JIT) baseline")
+    ap.add_argument("--no-baseline", action="store_true", help="skip the SciPy baseline (needs the bench extra)")
     a = ap.parse_args(argv)
     repeat = a.repeat or (5 if a.quick else 15)
     trials = a.trials or (40 if a.quick else 200)
@@ -109,25 +184,41 @@ def main(argv: list[str] | None = None) -> int:
     optuna.logging.set_verbosity(optuna.logging.ERROR)
 
     print("build times", file=sys.stderr)
-    print(format_table(bench_build(repeat)))
+    print(format_table(bench_build(repeat), nan="-"))
     print("\nclosed-loop runs: 10 s, home start, default gains, no dense output", file=sys.stderr)
-    runs = bench_runs(repeat, jit=True)
+    runs = bench_runs(repeat, True, ("reduced", "ode"))
     if not a.no_interpreted:
-        runs = pd.concat([runs, bench_runs(max(3, repeat // 3), jit=False)], ignore_index=True)
-    print(format_table(runs))
+        runs = pd.concat([runs, bench_runs(max(3, repeat // 3), False, ("reduced",))], ignore_index=True)
+    print(format_table(runs, nan="-"))
+    print("\nscaling: BSMC, scenario 2", file=sys.stderr)
+    print(format_table(bench_scaling(repeat), nan="-"))
+    base = None
+    if not a.no_baseline:
+        print("\nagainst the NumPy + scipy.integrate.solve_ivp baseline, matched accuracy", file=sys.stderr)
+        if a.quick:
+            base = bench_baseline(1, ("bsmc",), (2,), ("BDF",))
+        else:
+            base = bench_baseline(3, tuple(CONTROLLERS), (1, 2), BASELINE_METHODS)
+        print(format_table(base, nan="-"))
     print(f"\ntuning throughput, {trials} trials, BSMC, scenario 2, TPE", file=sys.stderr)
     tun = bench_tuning(trials)
-    print(format_table(tun))
+    print(format_table(tun, nan="-"))
 
-    def med(c, s, jit=True):
-        r = runs[(runs.controller == c) & (runs.scenario == s) & (runs.jit == jit)]
+    def med(c, s, jit=True, form="reduced"):
+        r = runs[(runs.controller == c) & (runs.scenario == s) & (runs.jit == jit) & (runs.formulation == form)]
         return float(r["median [ms]"].iloc[0])
 
     print()
     print(f"build_bsmc_s: {float(runs[(runs.controller == 'bsmc') & runs.jit]['build [s]'].iloc[0]):.3f}")
-    print(f"run_bsmc_s2_ms: {med('bsmc', 2):.2f}")
+    print(f"run_bsmc_s2_ms_reduced: {med('bsmc', 2):.2f}")
+    print(f"run_bsmc_s2_ms_ode: {med('bsmc', 2, form='ode'):.2f}")
     if not a.no_interpreted:
         print(f"jit_speedup_bsmc_s2: {med('bsmc', 2, False) / med('bsmc', 2):.1f}")
+    if base is not None:
+        sel = base[(base.controller == "bsmc") & (base.scenario == 2) & base.implementation.str.startswith("scipy")]
+        if len(sel):
+            print(f"speedup_vs_scipy_bsmc_s2_ode: {float(sel['ratio'].min()):.0f}")
+            print(f"speedup_vs_scipy_bsmc_s2_reduced: {float(sel['ratio vs reduced'].min()):.0f}")
     print(f"trials_per_s_default_storage: {float(tun['trials/s'].iloc[0]):.1f}")
     return 0
 

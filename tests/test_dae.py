@@ -2,7 +2,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from model.dae import IntegratorOptions, LagrangeDAE, ReducedDAE
+from model.dae import IntegratorOptions, LagrangeDAE, ReducedDAE, ReducedODE
 from model.open_loop import SingularPoseError, simulate_open_loop
 
 W0 = np.array([0.5, -0.3, 0.1])  # rad/s, design.md Sec. 1
@@ -17,11 +17,12 @@ def free_runs(robot):
     th0 = robot.inverse_kinematics([0, 0, -0.7])
     opts = IntegratorOptions(reltol=1e-8, abstol=1e-10, jit=False)
     return {
-        F.name: simulate_open_loop(F(robot), th0, W0, 0.4, 1e-3, options=opts) for F in (ReducedDAE, LagrangeDAE)
+        F.name: simulate_open_loop(F(robot), th0, W0, 0.4, 1e-3, options=opts)
+        for F in (ReducedDAE, LagrangeDAE, ReducedODE)
     }
 
 
-@pytest.mark.parametrize("name", ["reduced", "lagrange"])
+@pytest.mark.parametrize("name", ["reduced", "lagrange", "ode"])
 def test_energy_is_conserved(robot, free_runs, name):
     E = energy(robot, free_runs[name])
     assert np.max(np.abs(E - E[0])) <= 1e-5  # J

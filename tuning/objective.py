@@ -17,6 +17,7 @@ import numpy as np
 from controllers import Gains, get_controller
 from controllers.closed_loop import ClosedLoop, SimulationError
 from controllers.results import SimResult
+from model.dae import FORMULATIONS
 from model.scenarios import Scenario, get_scenario
 
 from .space import suggest
@@ -62,6 +63,7 @@ class Objective:
     seed: int = 0
     max_torque: float | None = None  # N m, absolute limit; None: the baseline's peak per joint
     duration: float = 10.0  # s
+    formulation: str = "ode"  # the reduced model with closed-form FK: same numbers to ~1e-6 rad, 2x faster
     _loop: ClosedLoop | None = field(default=None, init=False, repr=False)
     _baseline: dict[str, Any] | None = field(default=None, init=False, repr=False)
 
@@ -75,6 +77,8 @@ class Objective:
             raise ValueError(f"--cost: expected one of {', '.join(COSTS)}, got {self.cost!r}")
         if not (math.isfinite(self.effort_weight) and self.effort_weight >= 0):
             raise ValueError(f"--effort-weight: expected a number >= 0, got {self.effort_weight!r}")
+        if self.formulation not in FORMULATIONS:
+            raise ValueError(f"--formulation: expected one of {', '.join(FORMULATIONS)}, got {self.formulation!r}")
         if self.max_torque is not None and not (math.isfinite(self.max_torque) and self.max_torque > 0):
             raise ValueError(f"--max-torque: expected a positive torque in N m, got {self.max_torque!r}")
 
@@ -87,7 +91,7 @@ class Objective:
     @property
     def loop(self) -> ClosedLoop:
         if self._loop is None:
-            self._loop = ClosedLoop(self.controller, trajectory=self.trajectory)
+            self._loop = ClosedLoop(self.controller, trajectory=self.trajectory, formulation=self.formulation)
         return self._loop
 
     def scenario(self, number: int) -> Scenario:

@@ -17,6 +17,7 @@ import pandas as pd
 from tqdm import tqdm
 
 from controllers import CONTROLLERS
+from model.dae import FORMULATIONS
 
 from .cli import ArgumentParser, add_run_options, parse_scenario, run_cli
 from .objective import COSTS, Objective, TrialFailed
@@ -58,6 +59,8 @@ def build_parser() -> ArgumentParser:
     ap.add_argument("--study", default=None, help="study name (default derived, e.g. bsmc-s2-ise)")
     ap.add_argument("--export", default=None, help="gains YAML to write (default runs/<study>.yaml)")
     ap.add_argument("--no-summary", action="store_true", help="skip the baseline-against-best replay table")
+    ap.add_argument("--formulation", default="ode", choices=sorted(FORMULATIONS),
+                    help="plant model: ode (reduced, p by closed-form FK, CVODES; fastest), reduced, lagrange")
     add_run_options(ap)
     return ap
 
@@ -94,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
         raise ValueError("--multi-objective: needs two or more scenarios, one objective each")
     obj = Objective(
         a.controller, scenarios, a.cost, a.effort_weight, a.trajectory, a.start, a.disturbance,
-        seed=a.seed or 0, max_torque=a.max_torque,
+        seed=a.seed or 0, max_torque=a.max_torque, formulation=a.formulation,
     )
     study_name = a.study or default_study_name(obj, a.multi_objective)
     export_path = Path(a.export) if a.export else Path("runs") / f"{study_name}.yaml"

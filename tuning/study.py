@@ -47,6 +47,7 @@ def config(obj: Objective, multi_objective: bool) -> dict[str, Any]:
         "effort_weight": obj.effort_weight, "trajectory": obj.trajectory, "start": obj.start,
         "disturbance": obj.disturbance, "seed_disturbance": obj.seed if obj.disturbance == "random" else None,
         "max_torque": obj.max_torque, "multi_objective": multi_objective, "duration": obj.duration,
+        "formulation": obj.formulation,
     }
 
 
@@ -123,6 +124,7 @@ def export(
         "start": obj.start,
         "disturbance": effective_disturbance(obj),
         "max_torque": obj.max_torque,
+        "formulation": obj.formulation,
         "trial": int(trial.number),
         "trials_complete": counts(study)["complete"],
     }

@@ -1,0 +1,1 @@
+"""Independent reference implementations the workbench is measured against."""
