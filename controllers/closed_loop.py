@@ -161,8 +161,14 @@ class ClosedLoop:
         except RuntimeError as exc:
             msg = str(exc).strip().splitlines()[-1]
             raise SimulationError(
-                f"{self.controller} in scenario {scenario.number} from {start}: IDAS failed ({msg})"
+                f"{self.controller} in scenario {scenario.number} from {start}: integrator failed ({msg})"
             ) from None
+        stats = F.stats()
+        if not stats.get("success", True):  # CVODES can return with a failure flag instead of raising
+            raise SimulationError(
+                f"{self.controller} in scenario {scenario.number} from {start}: integrator failed "
+                f"({stats.get('return_status', 'unknown status')})"
+            )
         q = np.asarray(out["qf"])
         q_end = q[:, -1]
         tau0 = np.asarray(self.outputs(0.0, x0, z0, p)[4]).ravel()

@@ -138,20 +138,30 @@ class Objective:
             per[s], cost[s], eff[s] = term, c, e
             # sqrt of the excess quadrature, (N m) s^0.5, plus any excess at t = 0 itself
             over0 = float(np.max(np.abs(r.tau0) - lim))
-            cons[s] = float(math.sqrt(float(np.sum(r.excess))) + max(over0, 0.0))
+            # (a quadrature of a non-negative integrand can come out at -1e-17)
+            cons[s] = float(math.sqrt(max(float(np.sum(r.excess)), 0.0)) + max(over0, 0.0))
             tau0[s] = [float(v) for v in r.tau0]
         return Evaluation(per, cost, eff, cons, tau0)
 
     def replay(self, gains: Gains, dt: float = 1e-3) -> dict[int, SimResult]:
         return {s: self.loop.run(gains, self.scenario(s), self.start, self.duration, dt=dt) for s in self.scenarios}
 
-    def __call__(self, trial: Any, multi_objective: bool = False) -> float | list[float]:
+    def __call__(self, trial: Any, multi_objective: bool = False, guard: Any = None) -> float | list[float]:
+        """Score an Optuna trial. `guard`: a context manager around the simulations only
+        (the search uses it to let a second Ctrl-C abort a simulation, never a storage write)."""
         gains = suggest(trial, self.controller)
         try:
-            ev = self.evaluate(gains)
+            if guard is None:
+                ev = self.evaluate(gains)
+            else:
+                with guard:
+                    ev = self.evaluate(gains)
         except TrialFailed as exc:
             trial.set_user_attr("fail_reason", str(exc))
             raise
+        return self.record(trial, ev, multi_objective)
+
+    def record(self, trial: Any, ev: Evaluation, multi_objective: bool = False) -> float | list[float]:
         for s in self.scenarios:
             trial.set_constraint(f"torque_s{s}", ev.constraint[s])
             trial.set_user_attr(f"cost_s{s}", ev.cost[s])

@@ -7,6 +7,7 @@ is left RUNNING and the best gains so far are exported.
 
 from __future__ import annotations
 
+import signal
 import sys
 import time
 from pathlib import Path
@@ -17,6 +18,7 @@ import pandas as pd
 from tqdm import tqdm
 
 from controllers import CONTROLLERS
+from controllers.closed_loop import SimulationError
 from model.dae import FORMULATIONS
 
 from .cli import ArgumentParser, add_run_options, parse_scenario, run_cli
@@ -130,7 +132,7 @@ def main(argv: list[str] | None = None) -> int:
 
     print(f"study {study_name!r} in {a.storage}: {n_existing} trials so far; running {a.trials} more with "
           f"{sampler_name} ({'uses' if sampler_name in CONSTRAINT_AWARE else 'ignores'} the torque constraint)")
-    stop = GracefulStop()
+    stop = GracefulStop(restore=False)
 
     def progress(study: optuna.Study, trial: optuna.trial.FrozenTrial) -> None:
         bar.update(1)
@@ -140,7 +142,7 @@ def main(argv: list[str] | None = None) -> int:
 
     def objective(trial: optuna.Trial):
         try:
-            return obj(trial, a.multi_objective)
+            return obj(trial, a.multi_objective, guard=stop.simulating())
         except TrialFailed:
             if stop.aborted:
                 raise KeyboardInterrupt from None
@@ -150,16 +152,20 @@ def main(argv: list[str] | None = None) -> int:
     bar = tqdm(total=a.trials, file=sys.stderr, unit="trial", mininterval=0.5, dynamic_ncols=True)
     t0 = time.perf_counter()
     interrupted = False
-    with stop:
+    with stop:  # held to the end, so that a late Ctrl-C cannot interrupt the export
         try:
             study.optimize(objective, n_trials=a.trials, timeout=a.timeout, catch=(TrialFailed,),
                            callbacks=[progress, stop.callback], gc_after_trial=False)
         except KeyboardInterrupt:
             interrupted = True
-    bar.close()
-    wall = time.perf_counter() - t0
-    interrupted = interrupted or stop.requested
+        bar.close()
+        return report(a, obj, study, stop, export_path, time.perf_counter() - t0, interrupted)
 
+
+def report(a, obj: Objective, study: optuna.Study, stop: GracefulStop, export_path: Path, wall: float,
+           interrupted: bool) -> int:
+    """Counts, export, Pareto front and the baseline-against-best table."""
+    interrupted = interrupted or stop.requested
     if stop.aborted:
         print("aborted: the running trial was marked FAIL", file=sys.stderr)
     elif interrupted:
@@ -173,21 +179,25 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     export(export_path, study, best, obj, a.storage)
     if a.multi_objective:
-        front = pareto_front(study)
         print("Pareto front (feasible):")
         print(format_table(pd.DataFrame(
-            [{"trial": t.number, **{f"value_s{s}": v for s, v in zip(scenarios, t.values, strict=True)}}
-             for t in front])))
+            [{"trial": t.number, **{f"value_s{s}": v for s, v in zip(obj.scenarios, t.values, strict=True)}}
+             for t in pareto_front(study)])))
     if not (a.no_summary or stop.aborted):
-        base = obj.default_gains
-        table = summary_table(obj, {"baseline": base, f"best (trial {best.number})":
-                                    params_to_gains(a.controller, best.params)})
-        print(format_table(table))
-        lim = {s: np.round(obj.limit(s), 2).tolist() for s in scenarios}
-        print(f"peak-torque limit per joint [N m]: {lim}")
+        try:
+            with stop.simulating():  # a Ctrl-C here skips the table
+                table = summary_table(obj, {"baseline": obj.default_gains, f"best (trial {best.number})":
+                                            params_to_gains(a.controller, best.params)})
+            print(format_table(table))
+            lim = {s: np.round(obj.limit(s), 2).tolist() for s in obj.scenarios}
+            print(f"peak-torque limit per joint [N m]: {lim}")
+        except (KeyboardInterrupt, SimulationError):
+            print("summary table skipped", file=sys.stderr)
+            interrupted = True
     print(f"best value {sum(best.values):.6g} (trial {best.number}); gains: {export_path}")
     return 1 if interrupted else 0
 
-
 if __name__ == "__main__":
-    sys.exit(run_cli(main))
+    rc = run_cli(main)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # a Ctrl-C while the interpreter shuts down changes nothing
+    sys.exit(rc)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import signal
 import sys
 import threading
@@ -137,11 +138,26 @@ def export(
 
 @dataclass
 class GracefulStop:
-    """First SIGINT/SIGTERM: finish the running trial, then stop. Second: abort at once
-    (the running trial is marked FAIL by Optuna, which re-raises KeyboardInterrupt)."""
+    """First SIGINT/SIGTERM: finish the running trial, then stop. Second: abort the running
+    trial, which Optuna marks FAIL. The abort is raised only inside a simulation (see
+    `simulating`), never in the middle of a storage write."""
 
     requested: bool = False
     aborted: bool = False
+    in_simulation: bool = False
+    restore: bool = True  # False for a CLI: a late signal then only sets a flag while the process ends
+
+    @contextlib.contextmanager
+    def simulating(self):
+        if self.aborted:
+            raise KeyboardInterrupt
+        self.in_simulation = True
+        try:
+            yield
+        finally:
+            self.in_simulation = False
+        if self.aborted:
+            raise KeyboardInterrupt
 
     def __enter__(self) -> GracefulStop:
         self._old = {}
@@ -151,13 +167,16 @@ class GracefulStop:
         return self
 
     def __exit__(self, *exc) -> None:
-        for sig, h in self._old.items():
-            signal.signal(sig, h)
+        if self.restore:
+            for sig, h in self._old.items():
+                signal.signal(sig, h)
 
     def _handle(self, signum, frame) -> None:
         if self.requested:
             self.aborted = True
-            raise KeyboardInterrupt
+            if self.in_simulation:
+                raise KeyboardInterrupt  # CasADi turns it into a failed IDAS call
+            return
         self.requested = True
         print("\nstopping after the running trial (press Ctrl-C again to abort it)", file=sys.stderr, flush=True)
 
