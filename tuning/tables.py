@@ -23,3 +23,16 @@ def format_table(df: pd.DataFrame, nan: str = "never") -> str:
             out[c] = [(nan if (isinstance(v, float) and math.isnan(v)) else _fmt(v)) for v in out[c]]
     with pd.option_context("display.width", 250, "display.max_columns", 80, "display.max_colwidth", 60):
         return out.to_string(index=False)
+
+
+def to_markdown(df: pd.DataFrame, nan: str = "never") -> str:
+    """A GitHub Markdown table (no extra dependency)."""
+    def cell(v) -> str:
+        if isinstance(v, float):
+            return nan if math.isnan(v) else f"{v:.4g}"
+        return str(v).replace("|", "\\|")
+
+    head = "| " + " | ".join(map(str, df.columns)) + " |"
+    rule = "|" + "|".join("---" for _ in df.columns) + "|"
+    rows = ["| " + " | ".join(cell(v) for v in row) + " |" for row in df.itertuples(index=False)]
+    return "\n".join([head, rule, *rows]) + "\n"

@@ -1,0 +1,122 @@
+import subprocess
+import sys
+
+import numpy as np
+import optuna
+import pandas as pd
+import pytest
+from optuna.trial import TrialState
+
+from controllers import PDGains
+from studies.compare import controller_runs, main, wide_summary
+from studies.simulate import simulate
+from tuning.gains_io import GainsFile
+from tuning.storage import open_storage
+from tuning.study_table import study_row
+
+
+@pytest.fixture(scope="module")
+def pd_yaml(tmp_path_factory):
+    p = tmp_path_factory.mktemp("g") / "pd-soft.yaml"
+    GainsFile("pd", PDGains(kp=(400.0,) * 3, kd=(80.0,) * 3)).write(p)
+    return str(p)
+
+
+def test_long_table_columns_and_rows(pd_yaml):
+    long, runs = controller_runs(["pd", "bsmc"], [1, 2], [pd_yaml], duration=2.0)
+    metric_cols = list(simulate("pd", 1, duration=2.0).metrics().columns)
+    assert list(long.columns[:4]) == ["controller", "gains", "scenario", "joint"]
+    assert set(metric_cols) <= set(long.columns)
+    keys = long[["controller", "gains", "scenario"]].drop_duplicates()
+    assert len(keys) == 3 * 2 and len(long) == 3 * 2 * 3
+    assert set(keys.itertuples(index=False, name=None)) == {
+        ("pd", "default", 1), ("pd", "default", 2), ("bsmc", "default", 1), ("bsmc", "default", 2),
+        ("pd", "pd-soft", 1), ("pd", "pd-soft", 2)}
+    wide = wide_summary(long)
+    assert len(wide) == 3 and "s2 ise" in wide.columns and "s1 conv3 [s]" in wide.columns
+
+
+def test_metrics_equal_simulate(pd_yaml):
+    long, _ = controller_runs(["pd"], [2], [pd_yaml], duration=2.0)
+    ref = simulate("pd", 2, gains_path=pd_yaml, duration=2.0).metrics()
+    got = long[long.gains == "pd-soft"].reset_index(drop=True)
+    for col in ref.columns:
+        if col in ("controller", "scenario", "joint"):
+            continue
+        np.testing.assert_allclose(got[col].to_numpy(float), ref[col].to_numpy(float), rtol=1e-12, equal_nan=True)
+
+
+def test_study_table_counts_a_synthetic_study(tmp_path):
+    storage = open_storage(f"journal:{tmp_path / 'j.log'}")
+    st = optuna.create_study(study_name="syn", storage=storage)
+    st.set_user_attr("config", {"controller": "pd", "scenarios": [1], "cost": "ise"})
+    st.set_user_attr("sampler", "random")
+    values = [5.0, 4.0, None, 2.0, None, 1.0, 1.005, "prune"]
+    for i, v in enumerate(values):
+        t = st.ask({"x": optuna.distributions.FloatDistribution(0, 1)})
+        if i == 0:
+            t.set_user_attr("baseline", True)
+        t.set_constraint("torque", 0.0)
+        if v is None:
+            st.tell(t, state=TrialState.FAIL)
+        elif v == "prune":
+            st.tell(t, state=TrialState.PRUNED)
+        else:
+            st.tell(t, v)
+    row = study_row(st)
+    assert (row["complete"], row["failed"], row["pruned"]) == (5, 2, 1)
+    assert row["best"] == 1.0 and row["best trial"] == 5
+    assert row["trials to 1%"] == 6  # trial 5 is the first within 1 % of 1.0
+    assert row["baseline"] == 5.0 and row["improvement [%]"] == pytest.approx(80.0)
+    assert row["sampler"] == "random" and row["controller"] == "pd"
+
+
+def test_compare_writes_tables_and_pngs(tmp_path, pd_yaml, capsys):
+    url = f"journal:{tmp_path / 'j.log'}"
+    from tuning.search import main as search
+
+    assert search(["--scenario", "1", "--controller", "pd", "--trials", "6", "--storage", url, "--study", "s",
+                   "--export", str(tmp_path / "s.yaml"), "--no-summary"]) == 0
+    out = tmp_path / "cmp"
+    assert main(["--controllers", "pd", "bsp", "--scenarios", "1", "--gains", pd_yaml, str(tmp_path / "s.yaml"),
+                 "--storage", url, "--studies", "s", "--out", str(out), "--duration", "2"]) == 0
+    printed = capsys.readouterr().out
+    assert "study table" in printed and "*" in printed
+    for f in ["controllers.csv", "controllers.md", "controllers_long.csv", "studies.csv", "studies.md",
+              "errors_s1.png", "histories.png", "importance_s.png"]:
+        assert (out / f).stat().st_size > 100, f
+    table = pd.read_csv(out / "studies.csv")
+    assert table.loc[0, "complete"] + table.loc[0, "failed"] == 6
+
+
+def run(args, env, cwd):
+    return subprocess.run([sys.executable, "-m", "studies.compare", *args], capture_output=True, text=True,
+                          env=env, cwd=cwd, timeout=300)
+
+
+def test_error_cases_exit_2(tmp_path, cli_env, pd_yaml):
+    url = f"journal:{tmp_path / 'j.log'}"
+    r = run(["--storage", url, "--studies", "nope"], cli_env, tmp_path)
+    assert r.returncode == 2 and "empty" in r.stderr
+    storage = open_storage(url)
+    optuna.create_study(study_name="only", storage=storage)
+    r = run(["--storage", url, "--studies", "nope"], cli_env, tmp_path)
+    assert r.returncode == 2 and "no study 'nope'" in r.stderr
+    r = run(["--controllers", "bsmc", "--gains", pd_yaml], cli_env, tmp_path)
+    assert r.returncode == 2 and "not in --controllers" in r.stderr
+    empty = f"journal:{tmp_path / 'empty.log'}"
+    open_storage(empty)  # creates an empty journal
+    r = run(["--storage", empty, "--all-studies"], cli_env, tmp_path)
+    assert r.returncode == 2 and "holds no study" in r.stderr
+    assert "Traceback" not in r.stderr
+
+
+def test_fair_runs_all_controllers_under_one_limit(tmp_path, capsys):
+    from studies.fair import main as fair
+
+    rc = fair(["--scenarios", "1", "--trials", "4", "--seed", "0", "--controllers", "bsp", "bsmc-lyap",
+               "--storage", f"journal:{tmp_path / 'f.log'}", "--out", str(tmp_path / "fair"), "--max-torque", "60"])
+    out = capsys.readouterr().out
+    assert "peak > 60 N m" in out and "BREAKS" in out  # bsmc-lyap's defaults ask for 121 N m
+    assert rc in (0, 1)
+    assert (tmp_path / "fair" / "fair.csv").exists()
