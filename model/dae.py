@@ -69,9 +69,12 @@ class ReducedDAE(Formulation):
 
     def dae(self, x, z, tau, d):
         theta, dtheta = x[0:3], x[3:6]
-        mbar, cbar, gbar, _ = self.robot.reduced(theta, dtheta, z)
-        ddtheta = ca.solve(mbar, tau - d - gbar - cbar)
-        return ca.vertcat(dtheta, ddtheta), self.robot.constraint(theta, z)
+        return self.joint_ode(theta, dtheta, z, tau, d), self.robot.constraint(theta, z)
+
+    def joint_ode(self, theta, dtheta, p, tau, d):
+        """[theta'; theta''] from Mbar theta'' = tau - d - gbar - Cbar theta' at platform p."""
+        mbar, cbar, gbar, _ = self.robot.reduced(theta, dtheta, p)
+        return ca.vertcat(dtheta, ca.solve(mbar, tau - d - gbar - cbar))
 
     def platform(self, x, z):
         return z
@@ -136,22 +139,17 @@ class LagrangeDAE(Formulation):
         return x0, -np.linalg.solve(np.asarray(A), b)
 
 
-class ReducedODE(Formulation):
+class ReducedODE(ReducedDAE):
     """The reduced model with p eliminated by closed-form forward kinematics: x = [theta, theta'] (6),
     no algebraic states; integrated with CVODES. Same model as ReducedDAE, fewer unknowns
     (a speed switch: measured 3.5 ms against 7.8 ms per 10-s BSMC run)."""
 
     name = "ode"
-    nx = 6
     nz = 0
-    i_theta = slice(0, 3)
-    i_dtheta = slice(3, 6)
 
     def dae(self, x, z, tau, d):
         theta, dtheta = x[0:3], x[3:6]
-        p = self.robot.fk(theta)
-        mbar, cbar, gbar, _ = self.robot.reduced(theta, dtheta, p)
-        return ca.vertcat(dtheta, ca.solve(mbar, tau - d - gbar - cbar)), ca.SX(0, 1)
+        return self.joint_ode(theta, dtheta, self.robot.fk(theta), tau, d), ca.SX(0, 1)
 
     def platform(self, x, z):
         th = x[0:3]
