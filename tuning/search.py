@@ -10,6 +10,7 @@ from __future__ import annotations
 import signal
 import sys
 import time
+import uuid
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +23,7 @@ from controllers.closed_loop import SimulationError
 from model.dae import FORMULATIONS
 
 from .cli import ArgumentParser, add_run_options, parse_scenario, run_cli
-from .objective import COSTS, Objective, TrialFailed
+from .objective import COSTS, Objective
 from .space import SPACES, gains_to_params, params_to_gains
 from .storage import DEFAULT_STORAGE, StorageError, check_storage, open_storage
 from .study import (
@@ -34,12 +35,11 @@ from .study import (
     config,
     counts,
     default_study_name,
-    derived_seed,
     export,
-    make_sampler,
     pareto_front,
 )
 from .tables import format_table
+from .workers import RunSpec, open_study, reap_stale, run_parallel, run_trials, trials_of_run
 
 
 def build_parser() -> ArgumentParser:
@@ -61,6 +61,10 @@ def build_parser() -> ArgumentParser:
     ap.add_argument("--study", default=None, help="study name (default derived, e.g. bsmc-s2-ise)")
     ap.add_argument("--export", default=None, help="gains YAML to write (default runs/<study>.yaml)")
     ap.add_argument("--no-summary", action="store_true", help="skip the baseline-against-best replay table")
+    ap.add_argument("--workers", type=int, default=1, help="worker processes on this machine (each its own integrator)")
+    ap.add_argument("--heartbeat", type=float, default=2.0, help="seconds between worker heartbeats")
+    ap.add_argument("--grace", type=float, default=10.0,
+                    help="seconds without a heartbeat before a RUNNING trial counts as dead and is marked FAIL")
     ap.add_argument("--formulation", default="ode", choices=sorted(FORMULATIONS),
                     help="plant model: ode (reduced, p by closed-form FK, CVODES; fastest), reduced, lagrange")
     add_run_options(ap)
@@ -88,6 +92,10 @@ def main(argv: list[str] | None = None) -> int:
     # -------- validate everything before creating anything
     if a.trials < 1:
         raise ValueError(f"--trials: expected at least 1, got {a.trials}")
+    if a.workers < 1:
+        raise ValueError(f"--workers: expected at least 1, got {a.workers}")
+    if not (a.heartbeat > 0 and a.grace > a.heartbeat):
+        raise ValueError(f"--heartbeat/--grace: expected 0 < heartbeat < grace, got {a.heartbeat}, {a.grace}")
     if a.timeout is not None and not a.timeout > 0:
         raise ValueError(f"--timeout: expected a positive number of seconds, got {a.timeout}")
     sampler_name = a.sampler or ("nsga2" if a.multi_objective else "tpe")
@@ -124,40 +132,55 @@ def main(argv: list[str] | None = None) -> int:
     except StorageError:
         raise
     n_existing = len(study.get_trials(deepcopy=False))
-    study.sampler = make_sampler(sampler_name, derived_seed(a.seed, n_existing), a.multi_objective,
-                                 3 * len(SPACES[a.controller]))
     study.set_user_attr("sampler", sampler_name)
     if n_existing == 0:
         study.enqueue_trial(gains_to_params(a.controller, obj.default_gains), user_attrs={"baseline": True})
+    spec = RunSpec(a.storage, study_name, obj, sampler_name, a.seed, n_existing, a.multi_objective,
+                   run_id=uuid.uuid4().hex[:12], heartbeat=a.heartbeat, grace=a.grace,
+                   n_params=3 * len(SPACES[a.controller]))
+    study = open_study(spec)  # with its heartbeat settings and the worker-0 sampler
+    reap_stale(study, spec.grace)
 
     print(f"study {study_name!r} in {a.storage}: {n_existing} trials so far; running {a.trials} more with "
-          f"{sampler_name} ({'uses' if sampler_name in CONSTRAINT_AWARE else 'ignores'} the torque constraint)")
+          f"{sampler_name} ({'uses' if sampler_name in CONSTRAINT_AWARE else 'ignores'} the torque constraint)"
+          + (f" on {a.workers} worker processes" if a.workers > 1 else ""))
     stop = GracefulStop(restore=False)
+    bar = None
+    last_best = [0.0]
 
-    def progress(study: optuna.Study, trial: optuna.trial.FrozenTrial) -> None:
-        bar.update(1)
-        best = best_trial(study, a.multi_objective)
-        if best is not None:
-            bar.set_postfix_str(f"best {sum(best.values):.5g} (trial {best.number})", refresh=False)
+    def progress(n: int = 1) -> None:
+        bar.update(n)
+        if time.perf_counter() - last_best[0] > 0.5:
+            last_best[0] = time.perf_counter()
+            best = best_trial(study, a.multi_objective)
+            if best is not None:
+                bar.set_postfix_str(f"best {sum(best.values):.5g} (trial {best.number})", refresh=False)
 
-    def objective(trial: optuna.Trial):
-        try:
-            return obj(trial, a.multi_objective, guard=stop.simulating())
-        except TrialFailed:
-            if stop.aborted:
-                raise KeyboardInterrupt from None
-            raise
-
-    obj.baseline()  # build the loop and the baseline limits before the clock starts
-    bar = tqdm(total=a.trials, file=sys.stderr, unit="trial", mininterval=0.5, dynamic_ncols=True)
-    t0 = time.perf_counter()
-    interrupted = False
     with stop:  # held to the end, so that a late Ctrl-C cannot interrupt the export
-        try:
-            study.optimize(objective, n_trials=a.trials, timeout=a.timeout, catch=(TrialFailed,),
-                           callbacks=[progress, stop.callback], gc_after_trial=False)
-        except KeyboardInterrupt:
-            interrupted = True
+        if a.workers == 1:
+            obj.baseline()  # build the loop and the baseline limits before the clock starts
+        bar = tqdm(total=a.trials, file=sys.stderr, unit="trial", mininterval=0.5, dynamic_ncols=True)
+        t0 = time.perf_counter()
+        deadline = time.time() + a.timeout if a.timeout else float("inf")
+        used = [0]
+
+        def claim() -> bool:
+            if used[0] >= a.trials or time.time() > deadline:
+                return False
+            used[0] += 1
+            return True
+
+        if a.workers > 1:
+            interrupted = run_parallel(spec, a.trials, a.workers, a.timeout, stop, progress)
+            reap_stale(study, spec.grace, run_id=spec.run_id)  # the workers are gone
+            missing = a.trials - trials_of_run(study, spec.run_id)
+            if missing > 0 and not interrupted and time.time() < deadline:
+                obj.baseline()
+                used[0] = a.trials - missing  # slots a dead worker claimed but never used
+                interrupted = run_trials(study, spec, claim, stop, progress)
+        else:
+            interrupted = run_trials(study, spec, claim, stop, progress)
+        reap_stale(study, spec.grace, run_id=spec.run_id)
         bar.close()
         return report(a, obj, study, stop, export_path, time.perf_counter() - t0, interrupted)
 

@@ -1,0 +1,203 @@
+"""Running trials: in this process or in N worker processes on one study, crash-safe.
+
+- Exact totals: every worker claims a trial slot from one shared counter before it
+  asks Optuna for a trial, so `--trials N` is exact over all workers (Optuna's
+  MaxTrialsCallback would overshoot by up to N - 1).
+- Liveness: every trial records host, pid and this command's run id. With the RDB
+  storages (PostgreSQL, SQLite) Optuna's heartbeat marks a dead worker's trial FAIL;
+  the journal storage has none, so a thread here writes a `heartbeat` time into the
+  trial's user attributes, and every worker, before each trial, marks FAIL the
+  RUNNING trials whose heartbeat is older than the grace period.
+- The final step of the command marks FAIL this run's trials still RUNNING (its
+  workers are all gone by then) and runs any slots a dead worker never used.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import socket
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import optuna
+from optuna.storages import RDBStorage
+from optuna.trial import TrialState
+
+from .objective import Objective, TrialFailed
+from .storage import open_storage
+from .study import GracefulStop, derived_seed, make_sampler
+
+
+@dataclass
+class RunSpec:
+    """Everything a worker needs; picklable (the objective drops its integrators)."""
+
+    storage_url: str
+    study_name: str
+    objective: Objective
+    sampler: str
+    seed: int | None
+    n_existing: int
+    multi_objective: bool
+    run_id: str
+    heartbeat: float = 2.0  # s, between heartbeats
+    grace: float = 10.0  # s, without a heartbeat before a RUNNING trial counts as dead
+    n_params: int = 12
+
+
+def is_rdb(url: str) -> bool:
+    return url.startswith(("sqlite:", "postgresql", "mysql"))
+
+
+def open_study(spec: RunSpec, worker: int = 0) -> optuna.Study:
+    kw = {}
+    if is_rdb(spec.storage_url):
+        kw = {"heartbeat_interval": max(1, round(spec.heartbeat)), "grace_period": max(2, round(spec.grace))}
+    storage = open_storage(spec.storage_url, **kw)
+    sampler = make_sampler(spec.sampler, derived_seed(spec.seed, spec.n_existing, worker), spec.multi_objective,
+                           spec.n_params)
+    return optuna.load_study(study_name=spec.study_name, storage=storage, sampler=sampler)
+
+
+def _fail(study: optuna.Study, t: optuna.trial.FrozenTrial, reason: str) -> bool:
+    try:
+        study._storage.set_trial_user_attr(t._trial_id, "fail_reason", reason)
+        return study._storage.set_trial_state_values(t._trial_id, state=TrialState.FAIL)
+    except Exception:  # it finished meanwhile
+        return False
+
+
+def reap_stale(study: optuna.Study, grace: float, run_id: str | None = None) -> int:
+    """Mark FAIL the RUNNING trials whose worker stopped beating more than `grace` s ago,
+    and (with run_id) every RUNNING trial of that run, whose workers have all exited."""
+    if isinstance(study._storage, RDBStorage) and study._storage.is_heartbeat_enabled():
+        optuna.storages.fail_stale_trials(study)
+    n = 0
+    now = time.time()
+    for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
+        ua = t.user_attrs
+        if run_id is not None and ua.get("run_id") == run_id:
+            n += _fail(study, t, "its worker exited before finishing it")
+            continue
+        beat = ua.get("heartbeat")
+        if beat is None:
+            start = t.datetime_start.timestamp() if t.datetime_start else now
+            stale = now - start > grace and not isinstance(study._storage, RDBStorage)
+        else:
+            stale = now - float(beat) > grace
+        if stale:
+            n += _fail(study, t, f"no heartbeat for {grace:g} s from {ua.get('host')}:{ua.get('pid')}")
+    return n
+
+
+class Heartbeat:
+    """Writes time.time() into the trial's `heartbeat` user attribute every `interval` s."""
+
+    def __init__(self, trial: optuna.Trial, interval: float) -> None:
+        self.trial, self.interval = trial, interval
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.interval):
+            try:
+                self.trial.set_user_attr("heartbeat", time.time())
+            except Exception:
+                return
+
+    def __enter__(self) -> Heartbeat:
+        self.trial.set_user_attr("heartbeat", time.time())
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join()
+
+
+def run_trials(study: optuna.Study, spec: RunSpec, claim: Callable[[], bool], stop: GracefulStop,
+               on_done: Callable[[], None] = lambda: None) -> bool:
+    """Claim a slot, run one trial, repeat. Returns True when interrupted."""
+    obj = spec.objective
+    journal = not is_rdb(spec.storage_url)
+    host, pid = socket.gethostname(), os.getpid()
+
+    def objective(trial: optuna.Trial):
+        for k, v in (("run_id", spec.run_id), ("host", host), ("pid", pid)):
+            trial.set_user_attr(k, v)
+        try:
+            if journal:
+                with Heartbeat(trial, spec.heartbeat):
+                    return obj(trial, spec.multi_objective, guard=stop.simulating())
+            return obj(trial, spec.multi_objective, guard=stop.simulating())
+        except TrialFailed:
+            if stop.aborted:
+                raise KeyboardInterrupt from None
+            raise
+
+    try:
+        while not stop.requested:
+            if journal:
+                reap_stale(study, spec.grace)
+            if not claim():
+                break
+            study.optimize(objective, n_trials=1, catch=(TrialFailed,), gc_after_trial=False)
+            on_done()
+    except KeyboardInterrupt:
+        return True
+    return stop.requested
+
+
+def _worker(spec: RunSpec, index: int, counter, limit: int, deadline: float, halt, done) -> None:
+    optuna.logging.set_verbosity(optuna.logging.ERROR)
+    stop = GracefulStop(restore=False)
+    with stop:
+        study = open_study(spec, index)
+        spec.objective.baseline()  # each process builds its own integrators
+
+        def claim() -> bool:
+            if halt.is_set() or time.time() > deadline:
+                return False
+            with counter.get_lock():
+                if counter.value >= limit:
+                    return False
+                counter.value += 1
+                return True
+
+        def on_done() -> None:
+            with done.get_lock():
+                done.value += 1
+
+        run_trials(study, spec, claim, stop, on_done)
+
+
+def run_parallel(spec: RunSpec, n_trials: int, workers: int, timeout: float | None, stop: GracefulStop,
+                 progress: Callable[[int], None]) -> bool:
+    """N worker processes on the study; returns True when interrupted."""
+    ctx = mp.get_context("spawn")  # no CasADi state crosses a fork
+    counter, done = ctx.Value("i", 0), ctx.Value("i", 0)
+    halt = ctx.Event()
+    deadline = time.time() + timeout if timeout else float("inf")
+    procs = [ctx.Process(target=_worker, args=(spec, i, counter, n_trials, deadline, halt, done), daemon=False)
+             for i in range(workers)]
+    for p in procs:
+        p.start()
+    seen = 0
+    while any(p.is_alive() for p in procs):
+        if stop.requested:
+            halt.set()
+        for p in procs:
+            p.join(timeout=0.2)
+        if done.value > seen:
+            progress(done.value - seen)
+            seen = done.value
+    if done.value > seen:
+        progress(done.value - seen)
+    return stop.requested
+
+
+def trials_of_run(study: optuna.Study, run_id: str) -> int:
+    return sum(t.user_attrs.get("run_id") == run_id for t in study.get_trials(deepcopy=False))
