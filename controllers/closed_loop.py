@@ -26,6 +26,7 @@ from model.trajectories import HOME, make_reference
 
 from . import get_controller
 from .base import Gains
+from .drive import BIG, N_DRIVE, applied, drive_vector, friction, split
 from .results import QUAD_NAMES, CostResult, SimResult
 
 START_POSES = ("home", "reference")
@@ -54,6 +55,7 @@ class ClosedLoop:
     trajectory: str = "figure8"
     options: IntegratorOptions = DEFAULT_OPTIONS
     controller_options: dict = field(default_factory=dict)
+    soft_start: float | None = None  # s, quintic approach from home before the path (Drive.soft_start)
 
     def __post_init__(self) -> None:
         t_build = time.perf_counter()
@@ -61,7 +63,7 @@ class ClosedLoop:
         self.gains_cls = cls.gains_cls
         self.plant = DeltaRobot(self.params)
         self.nominal_robot = self.plant if self.nominal in (None, self.params) else DeltaRobot(self.nominal)
-        self.reference = make_reference(self.trajectory, self.nominal_robot)
+        self.reference = make_reference(self.trajectory, self.nominal_robot, self.soft_start)
         self.law = cls(self.nominal_robot, self.reference, **self.controller_options)
         self.form = make_formulation(self.formulation, self.plant)
 
@@ -72,18 +74,21 @@ class ClosedLoop:
         k = ca.SX.sym("k", nk)
         q = ca.SX.sym("q", N_PARAMS)
         lim = ca.SX.sym("tau_limit", 3)
-        p = ca.vertcat(k, q, lim)
-        self._np = (nk, N_PARAMS, 3)
+        dvec = ca.SX.sym("drive", N_DRIVE)
+        p = ca.vertcat(k, q, lim, dvec)
+        self._np = (nk, N_PARAMS, 3, N_DRIVE)
+        dv = split(dvec)
 
         theta, dtheta = self.form.joints(x)
         tau_cmd = self.law.law(t, theta, dtheta, k)
-        tau = tau_cmd  # the drive applies what is asked (saturation comes with the real-drive scenarios)
+        tau = applied(tau_cmd, dtheta, dv)
         d = disturbance(t, q)
-        ode, alg = self.form.dae(x, z, tau, d)
+        ode, alg = self.form.dae(x, z, tau - friction(dtheta, dv), d, dv["phys"])
         th_d = self.reference.joint(t)[0]
         e1 = theta - th_d
         excess = ca.fmax(ca.fabs(tau_cmd) - lim, 0.0)
         quad = ca.vertcat(e1**2, ca.fabs(e1), t * ca.fabs(e1), tau**2, excess**2)
+        self._sym = {"t": t, "x": x, "z": z, "p": p, "k": k, "q": q, "lim": lim, "dv": dv}
         self._dae = {"t": t, "x": x, "z": z, "p": p, "ode": ode, "alg": alg, "quad": quad}
         p_ref = self.reference.cartesian(t)[0]
         self.outputs = ca.Function(
@@ -113,15 +118,18 @@ class ClosedLoop:
         return F
 
     def parameters(self, gains: Gains, scenario: Scenario, tau_limit=None) -> np.ndarray:
+        """[gains, disturbance, tuning torque limit (3), drive] for one run."""
         if not isinstance(gains, self.gains_cls):
             raise TypeError(
                 f"gains: expected {self.gains_cls.__name__} for {self.controller}, got {type(gains).__name__}"
             )
         lim = np.full(3, np.inf) if tau_limit is None else np.broadcast_to(np.asarray(tau_limit, float), (3,))
-        lim = np.where(np.isfinite(lim), lim, 1e300)
-        return np.concatenate([gains.vector(), scenario.disturbance.vector(), lim])
+        lim = np.where(np.isfinite(lim), lim, BIG)
+        return np.concatenate([gains.vector(), scenario.disturbance.vector(), lim,
+                               drive_vector(scenario.drive, self.plant)])
 
-    def initial_state(self, start: str, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def start_pose(self, start: str, offset=None) -> tuple[np.ndarray, np.ndarray]:
+        """theta0, theta'0 (rad, rad/s): home at rest, or on the reference at t = 0; plus offset (3,) rad."""
         if start == "home":
             theta0 = self.plant.inverse_kinematics(HOME)
             dtheta0 = np.zeros(3)
@@ -130,10 +138,34 @@ class ClosedLoop:
             theta0, dtheta0 = np.asarray(th).ravel(), np.asarray(dth).ravel()
         else:
             raise ValueError(f"start: unknown {start!r}, expected one of {', '.join(START_POSES)}")
+        if offset is not None:
+            theta0 = theta0 + np.broadcast_to(np.asarray(offset, float), (3,))
+        return theta0, dtheta0
+
+    def initial_state(self, start: str, p: np.ndarray, offset=None) -> tuple[np.ndarray, np.ndarray]:
+        theta0, dtheta0 = self.start_pose(start, offset)
         x_probe = np.zeros(self.form.nx)
         x_probe[self.form.i_theta], x_probe[self.form.i_dtheta] = theta0, dtheta0
         outs = self.outputs(0.0, x_probe, np.zeros(self.form.nz), p)
-        return self.form.initial(theta0, dtheta0, np.asarray(outs[4]).ravel(), np.asarray(outs[7]).ravel())
+        phys = p[sum(self._np[:3]):][:3]
+        return self.form.initial(theta0, dtheta0, np.asarray(outs[3]).ravel(), np.asarray(outs[7]).ravel(), phys)
+
+    def meta(self, scenario: Scenario, start: str, duration: float) -> dict:
+        return {
+            "controller": self.controller, "scenario": scenario.number, "start": start,
+            "trajectory": self.trajectory, "formulation": self.formulation,
+            "disturbance": scenario.disturbance.kind, "duration": float(duration),
+            "tau_max": scenario.drive.tau_max, "sample_rate": scenario.drive.sample_rate,
+        }
+
+    def sampled(self, rate: float, duration: float):
+        """The sampled-data loop at `rate` Hz over `duration` s (built once, then cached)."""
+        from .sampled import SampledLoop
+
+        key = ("sampled", float(rate), float(duration))
+        if key not in self._integrators:
+            self._integrators[key] = SampledLoop(self, float(rate), float(duration))
+        return self._integrators[key]
 
     # ------------------------------------------------------------------ running
     def run(
@@ -144,17 +176,25 @@ class ClosedLoop:
         duration: float = 10.0,
         dt: float | None = None,
         tau_limit=None,
+        offset=None,
     ) -> SimResult | CostResult:
-        """One closed-loop run. dt=None: costs only (CostResult); else dense output on 0:dt:duration."""
+        """One closed-loop run. dt=None: costs only (CostResult); else dense output on 0:dt:duration.
+        tau_limit (N m) feeds the excess quadrature; offset (3,) rad is added to the start pose."""
         gains = gains if gains is not None else self.gains_cls()
         if not isinstance(scenario, Scenario):
             scenario = get_scenario(scenario)
+        if (scenario.drive.soft_start or None) != self.soft_start:
+            raise ValueError(f"soft_start: the scenario asks for {scenario.drive.soft_start}, this loop was "
+                             f"built with {self.soft_start}; build ClosedLoop(soft_start=...)")
+        if scenario.drive.sampled:
+            return self.sampled(scenario.drive.sample_rate, duration).run(
+                gains, scenario, start, dt, tau_limit, offset)
         if not (np.isfinite(duration) and duration > 0):
             raise ValueError(f"duration: expected > 0 s, got {duration!r}")
         if dt is not None and not (np.isfinite(dt) and 0 < dt <= duration):
             raise ValueError(f"dt: expected 0 < dt <= duration, got {dt!r}")
         p = self.parameters(gains, scenario, tau_limit)
-        x0, z0 = self.initial_state(start, p)
+        x0, z0 = self.initial_state(start, p, offset)
         F = self.integrator(duration, dt)
         try:
             out = F(x0=x0, z0=z0, p=p)
@@ -172,11 +212,7 @@ class ClosedLoop:
         q = np.asarray(out["qf"])
         q_end = q[:, -1]
         tau0 = np.asarray(self.outputs(0.0, x0, z0, p)[4]).ravel()
-        meta = {
-            "controller": self.controller, "scenario": scenario.number, "start": start,
-            "trajectory": self.trajectory, "formulation": self.formulation,
-            "disturbance": scenario.disturbance.kind, "duration": float(duration),
-        }
+        meta = self.meta(scenario, start, duration)
         quads = {name: q_end[3 * i : 3 * i + 3] for i, name in enumerate(QUAD_NAMES)}
         if dt is None:
             return CostResult(meta=meta, tau0=tau0, **quads)

@@ -83,7 +83,18 @@ class SimResult(CostResult):
             cols[f"d{j + 1}"] = self.d[:, j]
         for j in range(3):
             cols[f"tau_cmd{j + 1}"] = self.tau_cmd[:, j]
+        meas = getattr(self, "theta_meas", None)
+        if meas is not None:
+            for j in range(3):
+                cols[f"theta_meas{j + 1}"] = meas[:, j]
         return pd.DataFrame(cols)
+
+    def saturation_fraction(self) -> np.ndarray:
+        """(3,) fraction of the grid where |tau_cmd| exceeds the drive's tau_max (0 without one)."""
+        tmax = self.meta.get("tau_max")
+        if tmax is None:
+            return np.zeros(3)
+        return np.mean(np.abs(self.tau_cmd) > tmax, axis=0)
 
     def metrics(self) -> pd.DataFrame:
         """Per-joint metrics, one row per joint."""
@@ -114,6 +125,7 @@ class SimResult(CostResult):
             "chattering": tv,
             "cart_rms_mm": 1e3 * np.sqrt(np.mean(cart**2)),
             "cart_rms_after_1s_mm": 1e3 * cart_late,
+            "saturated_fraction": self.saturation_fraction(),
         })
         return df
 

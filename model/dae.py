@@ -41,9 +41,16 @@ class Formulation:
         ode, alg = self.dae(x, z, tau, d)
         self.ode = ca.Function("ode", [x, z, tau, d], [ode], ["x", "z", "tau", "d"], ["xdot"])
         self.alg = ca.Function("alg", [x, z, tau, d], [alg], ["x", "z", "tau", "d"], ["alg"])
+        phys = ca.SX.sym("phys", 3)
+        self.alg_phys = ca.Function("alg_phys", [x, z, tau, d, phys], [self.dae(x, z, tau, d, phys)[1]],
+                                    ["x", "z", "tau", "d", "phys"], ["alg"])
 
-    def dae(self, x: ca.SX, z: ca.SX, tau: ca.SX, d: ca.SX) -> tuple[ca.SX, ca.SX]:
+    def dae(self, x: ca.SX, z: ca.SX, tau: ca.SX, d: ca.SX, phys=None) -> tuple[ca.SX, ca.SX]:
+        """(ode, alg); phys: [arm inertia, platform mass, arm gravity], symbolic or None (the params')."""
         raise NotImplementedError
+
+    def _phys(self, phys):
+        return self.robot.phys_vector() if phys is None else phys
 
     def joints(self, x: ca.SX) -> tuple[ca.SX, ca.SX]:
         """theta, dtheta: the measured joint states, as slices of x (symbolic or numeric)."""
@@ -53,7 +60,8 @@ class Formulation:
         raise NotImplementedError
 
     def initial(
-        self, theta0: np.ndarray, dtheta0: np.ndarray, tau0: np.ndarray | None = None, d0: np.ndarray | None = None
+        self, theta0: np.ndarray, dtheta0: np.ndarray, tau0: np.ndarray | None = None, d0: np.ndarray | None = None,
+        phys: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         raise NotImplementedError
 
@@ -67,19 +75,19 @@ class ReducedDAE(Formulation):
     i_theta = slice(0, 3)
     i_dtheta = slice(3, 6)
 
-    def dae(self, x, z, tau, d):
+    def dae(self, x, z, tau, d, phys=None):
         theta, dtheta = x[0:3], x[3:6]
-        return self.joint_ode(theta, dtheta, z, tau, d), self.robot.constraint(theta, z)
+        return self.joint_ode(theta, dtheta, z, tau, d, phys), self.robot.constraint(theta, z)
 
-    def joint_ode(self, theta, dtheta, p, tau, d):
+    def joint_ode(self, theta, dtheta, p, tau, d, phys=None):
         """[theta'; theta''] from Mbar theta'' = tau - d - gbar - Cbar theta' at platform p."""
-        mbar, cbar, gbar, _ = self.robot.reduced(theta, dtheta, p)
+        mbar, cbar, gbar, _ = self.robot.reduced_phys(theta, dtheta, p, self._phys(phys))
         return ca.vertcat(dtheta, ca.solve(mbar, tau - d - gbar - cbar))
 
     def platform(self, x, z):
         return z
 
-    def initial(self, theta0, dtheta0, tau0=None, d0=None):
+    def initial(self, theta0, dtheta0, tau0=None, d0=None, phys=None):
         theta0 = np.asarray(theta0, float).ravel()
         p0 = self.robot.forward_kinematics(theta0)
         return np.concatenate([theta0, np.asarray(dtheta0, float).ravel()]), p0
@@ -105,14 +113,15 @@ class LagrangeDAE(Formulation):
         self.baumgarte = float(baumgarte)
         super().__init__(robot)
 
-    def dae(self, x, z, tau, d):
+    def dae(self, x, z, tau, d, phys=None):
         P = self.robot.params
+        m_a, m_p, k_g = (self._phys(phys)[i] for i in range(3))
         s, sdot = x[0:6], x[6:12]
         theta, p = s[0:3], s[3:6]
         f = self.robot.constraint(theta, p)
         phi = ca.horzcat(self.robot.phi_a(theta, p), self.robot.phi_p(theta, p))
-        minv = ca.vertcat(ca.DM.ones(3) / P.arm_inertia, ca.DM.ones(3) / P.platform_mass)
-        g_s = ca.vertcat(-P.arm_gravity * ca.cos(theta), 0.0, 0.0, P.platform_mass * P.g)
+        minv = ca.vertcat(ca.repmat(1.0 / m_a, 3, 1), ca.repmat(1.0 / m_p, 3, 1))
+        g_s = ca.vertcat(-k_g * ca.cos(theta), 0.0, 0.0, m_p * P.g)
         q = ca.vertcat(tau - d, ca.DM.zeros(3)) - g_s
         sddot = minv * (q - phi.T @ z)
         phidot_sdot = ca.jtimes(phi @ sdot, s, sdot)
@@ -123,7 +132,7 @@ class LagrangeDAE(Formulation):
     def platform(self, x, z):
         return x[3:6]
 
-    def initial(self, theta0, dtheta0, tau0=None, d0=None):
+    def initial(self, theta0, dtheta0, tau0=None, d0=None, phys=None):
         theta0 = np.asarray(theta0, float).ravel()
         dtheta0 = np.asarray(dtheta0, float).ravel()
         p0 = self.robot.forward_kinematics(theta0)
@@ -133,7 +142,8 @@ class LagrangeDAE(Formulation):
         d0 = np.zeros(3) if d0 is None else np.asarray(d0, float).ravel()
         # alg is affine in lambda: solve it exactly.
         lam = ca.SX.sym("lam", 3)
-        res = self.alg(x0, lam, tau0, d0)
+        phys = self.robot.phys_vector() if phys is None else np.asarray(phys, float)
+        res = self.alg_phys(x0, lam, tau0, d0, phys)
         A = ca.Function("A", [lam], [ca.jacobian(res, lam)])(np.zeros(3))
         b = np.asarray(ca.Function("b", [lam], [res])(np.zeros(3))).ravel()
         return x0, -np.linalg.solve(np.asarray(A), b)
@@ -147,15 +157,15 @@ class ReducedODE(ReducedDAE):
     name = "ode"
     nz = 0
 
-    def dae(self, x, z, tau, d):
+    def dae(self, x, z, tau, d, phys=None):
         theta, dtheta = x[0:3], x[3:6]
-        return self.joint_ode(theta, dtheta, self.robot.fk(theta), tau, d), ca.SX(0, 1)
+        return self.joint_ode(theta, dtheta, self.robot.fk(theta), tau, d, phys), ca.SX(0, 1)
 
     def platform(self, x, z):
         th = x[0:3]
         return self.robot.fk(th) if isinstance(x, (ca.SX, ca.MX)) else np.asarray(self.robot.fk(th)).ravel()
 
-    def initial(self, theta0, dtheta0, tau0=None, d0=None):
+    def initial(self, theta0, dtheta0, tau0=None, d0=None, phys=None):
         return np.concatenate([np.asarray(theta0, float).ravel(), np.asarray(dtheta0, float).ravel()]), np.zeros(0)
 
 

@@ -3,7 +3,9 @@
 All shapes are one parametric CasADi expression, so switching between none, the
 paper's profile and a random draw changes parameters, never the graph:
 
-    d(t) = s_paper * paper(t) + sum_k a_jk sin(w_jk t + phi_jk)
+    d(t) = s_paper * paper(t; phase) + sum_k a_jk sin(w_jk t + phi_jk)
+
+The phase (3,) rad shifts the sinusoids of the paper's profile (robustness draws).
 """
 
 from __future__ import annotations
@@ -16,23 +18,25 @@ import numpy as np
 N_MODES = 6  # sinusoids per joint in the random disturbance
 RANDOM_BAND = (0.5, 10.0)  # rad/s, band of the random disturbance
 RANDOM_RMS = 0.1  # N m, RMS per joint of the random disturbance at scale 1
-N_PARAMS = 1 + 3 * 3 * N_MODES
+OFF = 4  # q = [scale, phase (3), amplitudes, frequencies, phases of the random modes]
+N_PARAMS = OFF + 3 * 3 * N_MODES
 
 
-def paper_disturbance(t: ca.SX) -> ca.SX:
+def paper_disturbance(t: ca.SX, phase=(0.0, 0.0, 0.0)) -> ca.SX:
     """The project's reconstruction of the paper's Fig. 4 (design.md Sec. 4), N m."""
     step = ca.if_else(t >= 2.0, 1.0, 0.0)
-    return ca.vertcat(0.2 * ca.sin(5 * t) + 0.1 * step, 0.15 * ca.cos(3 * t), 0.1 * ca.sin(7 * t + 1))
+    return ca.vertcat(0.2 * ca.sin(5 * t + phase[0]) + 0.1 * step, 0.15 * ca.cos(3 * t + phase[1]),
+                      0.1 * ca.sin(7 * t + 1 + phase[2]))
 
 
 def disturbance_expr(t: ca.SX, q: ca.SX) -> ca.SX:
     """d(t) (3,) N m for the parameter vector q (N_PARAMS,) laid out as DisturbanceSpec.vector()."""
     n = 3 * N_MODES
-    amp = ca.reshape(q[1 : 1 + n], 3, N_MODES)
-    w = ca.reshape(q[1 + n : 1 + 2 * n], 3, N_MODES)
-    ph = ca.reshape(q[1 + 2 * n : 1 + 3 * n], 3, N_MODES)
+    amp = ca.reshape(q[OFF : OFF + n], 3, N_MODES)
+    w = ca.reshape(q[OFF + n : OFF + 2 * n], 3, N_MODES)
+    ph = ca.reshape(q[OFF + 2 * n : OFF + 3 * n], 3, N_MODES)
     rand = ca.sum2(amp * ca.sin(w * t + ph))
-    return q[0] * paper_disturbance(t) + rand
+    return q[0] * paper_disturbance(t, (q[1], q[2], q[3])) + rand
 
 
 DISTURBANCE_KINDS = ("none", "paper", "random")
@@ -40,11 +44,13 @@ DISTURBANCE_KINDS = ("none", "paper", "random")
 
 @dataclass(frozen=True)
 class DisturbanceSpec:
-    """kind: none | paper | random; scale multiplies the amplitude; seed draws the random one."""
+    """kind: none | paper | random; scale multiplies the amplitude; seed draws the random one;
+    phase (3,) rad shifts the paper profile's sinusoids."""
 
     kind: str = "none"
     scale: float = 1.0
     seed: int = 0
+    phase: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     def __post_init__(self) -> None:
         if self.kind not in DISTURBANCE_KINDS:
@@ -57,6 +63,7 @@ class DisturbanceSpec:
         n = 3 * N_MODES
         if self.kind == "paper":
             q[0] = self.scale
+            q[1:4] = self.phase
         elif self.kind == "random":
             rng = np.random.default_rng(self.seed)
             amp = rng.standard_normal((3, N_MODES))
@@ -65,9 +72,9 @@ class DisturbanceSpec:
             w = rng.uniform(*RANDOM_BAND, size=(3, N_MODES))
             ph = rng.uniform(0.0, 2 * np.pi, size=(3, N_MODES))
             # column-major, as ca.reshape reads it
-            q[1 : 1 + n] = amp.ravel(order="F")
-            q[1 + n : 1 + 2 * n] = w.ravel(order="F")
-            q[1 + 2 * n :] = ph.ravel(order="F")
+            q[OFF : OFF + n] = amp.ravel(order="F")
+            q[OFF + n : OFF + 2 * n] = w.ravel(order="F")
+            q[OFF + 2 * n :] = ph.ravel(order="F")
         return q
 
 

@@ -36,6 +36,7 @@ class DeltaRobot:
       fk(theta) -> p[3]                             closed-form three-sphere intersection, lower root
       reduced(theta, dtheta, p) -> Mbar[3x3], cbar[3], gbar[3], J[3x3]
           Mbar theta'' + cbar + gbar + d = tau, with p' = J theta' and cbar = Cbar theta'
+      reduced_phys(theta, dtheta, p, phys[3]) -> the same with the masses as inputs (phys_vector())
       energy(theta, dtheta, p, dp) -> E              J
     """
 
@@ -69,21 +70,40 @@ class DeltaRobot:
         phidot_v = ca.jtimes(ca.jacobian(f, s) @ v, s, v)
         phidot_sdot = ca.substitute(phidot_v, v, sdot)
         jdot_dtheta = -ca.solve(phi_p, phidot_sdot)
-        m_a, m_p = P.arm_inertia, P.platform_mass
+        # The masses enter linearly; `reduced_phys` takes them as inputs so that a plant's
+        # payload or mass mismatch is a parameter, not a rebuild.
+        phys = ca.SX.sym("phys", 3)  # [arm inertia kg m^2, platform mass kg, arm gravity N m]
+        m_a, m_p, k_g = phys[0], phys[1], phys[2]
         mbar = m_a * ca.SX.eye(3) + m_p * (J.T @ J)
         cbar = m_p * (J.T @ jdot_dtheta)
-        g_a = -P.arm_gravity * ca.cos(theta)
-        g_p = ca.vertcat(0.0, 0.0, m_p * P.g)
-        gbar = g_a + J.T @ g_p
-        self.reduced = ca.Function(
-            "reduced", [theta, dtheta, p], [mbar, cbar, gbar, J],
-            ["theta", "dtheta", "p"], ["Mbar", "cbar", "gbar", "J"],
+        gbar = -k_g * ca.cos(theta) + J.T @ ca.vertcat(0.0, 0.0, m_p * P.g)
+        self.reduced_phys = ca.Function(
+            "reduced_phys", [theta, dtheta, p, phys], [mbar, cbar, gbar, J],
+            ["theta", "dtheta", "p", "phys"], ["Mbar", "cbar", "gbar", "J"],
         )
+        outs = self.reduced_phys(theta, dtheta, p, self.phys_vector())
+        self.reduced = ca.Function(
+            "reduced", [theta, dtheta, p], list(outs), ["theta", "dtheta", "p"], ["Mbar", "cbar", "gbar", "J"],
+        )
+        m_a, m_p = P.arm_inertia, P.platform_mass
         energy = (
             0.5 * m_a * ca.sumsqr(dtheta) + 0.5 * m_p * ca.sumsqr(dp)
             - P.arm_gravity * ca.sum1(ca.sin(theta)) + m_p * P.g * p[2]
         )
         self.energy = ca.Function("energy", [theta, dtheta, p, dp], [energy], ["theta", "dtheta", "p", "dp"], ["E"])
+
+    def phys_vector(self, m_load: float | None = None, m1: float = 1.0, m_b: float = 1.0,
+                    I_ly: float = 1.0) -> np.ndarray:
+        """[arm inertia, platform mass, arm gravity] of these parameters, with an optional
+        payload (kg, replaces params.m_load) and mismatch factors on m1, m_b and I_ly."""
+        P = self.params
+        mb = P.m_b * m_b
+        load = P.m_load if m_load is None else m_load
+        return np.array([
+            float(P.I_ly) * I_ly + mb * P.L1**2,
+            P.mp + 3.0 * mb + load,
+            P.g * P.L1 * (0.5 * P.m1 * m1 + mb),
+        ])
 
     # ------------------------------------------------------------------ graph
     def _f_arm(self, i: int, th: ca.SX, p: ca.SX, rr: float) -> ca.SX:

@@ -51,8 +51,37 @@ class Reference:
                 raise UnreachableError(f"trajectory {self.name!r} at t = {tk:.3f} s: {exc}") from None
 
 
-def make_reference(name: str, robot: DeltaRobot) -> Reference:
+def soft_start_path(path: Callable[[ca.SX], ca.SX], T: float) -> Callable[[ca.SX], ca.SX]:
+    """Home at rest, then a quintic that meets the path's position, velocity and acceleration
+    at t = T (C2), then the path shifted by T."""
+    tau = ca.SX.sym("tau")
+    q = path(tau)
+    dq = ca.jacobian(q, tau)
+    ddq = ca.jacobian(dq, tau)
+    end = ca.Function("end", [tau], [q, dq, ddq])
+    p1, v1, a1 = (ca.DM(v) for v in end(0.0))
+    p0 = ca.DM(HOME)
+
+    def blended(t: ca.SX) -> ca.SX:
+        u = ca.fmin(ca.fmax(t / T, 0.0), 1.0)
+        h0 = 1 - 10 * u**3 + 15 * u**4 - 6 * u**5
+        h3 = 0.5 * u**3 - u**4 + 0.5 * u**5
+        h4 = -4 * u**3 + 7 * u**4 - 3 * u**5
+        h5 = 10 * u**3 - 15 * u**4 + 6 * u**5
+        approach = h0 * p0 + h3 * a1 * T**2 + h4 * v1 * T + h5 * p1
+        return ca.if_else(t < T, approach, path(t - T))
+
+    return blended
+
+
+def make_reference(name: str, robot: DeltaRobot, soft_start: float | None = None) -> Reference:
+    """soft_start: seconds of quintic approach from home at rest before the path begins (None: none)."""
     path = TRAJECTORIES[check_trajectory(name)]
+    if soft_start is not None:
+        if not (np.isfinite(soft_start) and soft_start > 0):
+            raise ValueError(f"soft_start: expected a positive time in s, got {soft_start!r}")
+        path = soft_start_path(path, float(soft_start))
+        name = f"{name}+soft{soft_start:g}"
     t = ca.SX.sym("t")
     p = path(t)
     dp = ca.jacobian(p, t)

@@ -7,6 +7,7 @@ Every figure is a median over repeated runs in this process, with the spread
 from __future__ import annotations
 
 import dataclasses
+import os
 import statistics
 import sys
 import tempfile
@@ -126,6 +127,35 @@ def bench_scaling(repeat: int) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def bench_workers(n_trials: int, pg_url: str | None) -> pd.DataFrame:
+    """The same BSMC study (scenario 2, TPE) with 1 and 2 worker processes, journal file and PostgreSQL."""
+    import contextlib
+    import io
+    import uuid
+
+    from tuning.search import main as search
+
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        urls = {"journal file (default)": f"journal:{Path(tmp) / 'w.log'}"}
+        if pg_url:
+            urls["postgresql"] = pg_url
+        for label, url in urls.items():
+            for workers in (1, 2):
+                name = f"bench-w{workers}-{uuid.uuid4().hex[:6]}"
+                t0 = time.perf_counter()
+                with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+                    rc = search(["--scenario", "2", "--trials", str(n_trials), "--workers", str(workers), "--seed", "0",
+                                 "--storage", url, "--study", name, "--export", str(Path(tmp) / f"{name}.yaml"),
+                                 "--no-summary"])
+                wall = time.perf_counter() - t0
+                rows.append({"storage": label, "workers": workers, "trials": n_trials, "rc": rc, "wall [s]": wall,
+                             "trials/s": n_trials / wall})
+    df = pd.DataFrame(rows)
+    df["speedup"] = df["trials/s"] / df.groupby("storage")["trials/s"].transform("first")
+    return df
+
+
 def bench_build(repeat: int) -> pd.DataFrame:
     """Graph build of the model and each DAE formulation, and of one closed-loop integrator."""
     from model import DeltaRobot
@@ -176,6 +206,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--trials", type=int, default=None, help="trials per tuning benchmark (default 200, quick 40)")
     ap.add_argument("--no-interpreted", action="store_true", help="skip the interpreted (no-JIT) baseline")
     ap.add_argument("--no-baseline", action="store_true", help="skip the SciPy baseline (needs the bench extra)")
+    ap.add_argument("--postgres", default=os.environ.get("DELTA_TEST_POSTGRES"),
+                    help="PostgreSQL URL for the worker benchmark (default $DELTA_TEST_POSTGRES; none: skipped)")
     a = ap.parse_args(argv)
     repeat = a.repeat or (5 if a.quick else 15)
     trials = a.trials or (40 if a.quick else 200)
@@ -203,6 +235,11 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\ntuning throughput, {trials} trials, BSMC, scenario 2, TPE", file=sys.stderr)
     tun = bench_tuning(trials)
     print(format_table(tun, nan="-"))
+    wt = 100 if a.quick else 400
+    print(f"\nparallel workers, {wt}-trial BSMC study, scenario 2, TPE (whole command, worker start-up included)",
+          file=sys.stderr)
+    work = bench_workers(wt, a.postgres)
+    print(format_table(work, nan="-"))
 
     def med(c, s, jit=True, form="reduced"):
         r = runs[(runs.controller == c) & (runs.scenario == s) & (runs.jit == jit) & (runs.formulation == form)]
@@ -220,6 +257,10 @@ def main(argv: list[str] | None = None) -> int:
             print(f"speedup_vs_scipy_bsmc_s2_ode: {float(sel['ratio'].min()):.0f}")
             print(f"speedup_vs_scipy_bsmc_s2_reduced: {float(sel['ratio vs reduced'].min()):.0f}")
     print(f"trials_per_s_default_storage: {float(tun['trials/s'].iloc[0]):.1f}")
+    for label, key in (("journal file (default)", "journal"), ("postgresql", "postgres")):
+        w = work[(work.storage == label) & (work.workers == 2)]
+        if len(w):
+            print(f"two_worker_speedup_{key}: {float(w['speedup'].iloc[0]):.2f}")
     return 0
 
 

@@ -16,7 +16,7 @@ from model.dae import FORMULATIONS
 from model.params import write_text_atomic
 from model.scenarios import get_scenario
 from model.trajectories import make_reference
-from tuning.cli import ArgumentParser, add_run_options, controller_arg, parse_scenario, run_cli
+from tuning.cli import ArgumentParser, add_run_options, controller_arg, drive_overrides, parse_scenario, run_cli
 from tuning.gains_io import load_gains
 from tuning.tables import format_table
 
@@ -39,6 +39,7 @@ def simulate(
     duration: float = 10.0,
     dt: float = 1e-3,
     formulation: str = "reduced",
+    drive: dict | None = None,
 ) -> SimResult:
     """The run `studies.simulate` makes, for other commands and tests to reuse."""
     get_controller(controller)
@@ -52,16 +53,19 @@ def simulate(
     if gains_path is not None:
         gains = load_gains(gains_path, controller=controller).gains
     params = params or DeltaParams()
-    sc = get_scenario(scenario, disturbance, seed=seed or 0, scale=disturbance_scale)
-    make_reference(trajectory, DeltaRobot(params)).check_reachable(DeltaRobot(params), duration)
-    loop = ClosedLoop(controller, params=params, formulation=formulation, trajectory=trajectory)
+    sc = get_scenario(scenario, disturbance, seed=seed or 0, scale=disturbance_scale, **(drive or {}))
+    robot = DeltaRobot(params)
+    make_reference(trajectory, robot, sc.drive.soft_start).check_reachable(robot, duration)
+    loop = ClosedLoop(controller, params=params, formulation=formulation, trajectory=trajectory,
+                      soft_start=sc.drive.soft_start)
     return loop.run(gains, sc, start=start, duration=duration, dt=dt)
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = ArgumentParser(prog="python -m studies.simulate", description=__doc__)
     controller_arg(ap)
-    ap.add_argument("--scenario", type=parse_scenario, default=1, help="scenario number (1, 2)")
+    ap.add_argument("--scenario", type=parse_scenario, default=1,
+                    help="1 nominal, 2 disturbed, 3 drive limits, 4 robust")
     ap.add_argument("--gains", help="gains YAML (as exported by tuning.search)")
     ap.add_argument("--params", help="plant parameters YAML (DeltaParams); default: the paper's")
     add_run_options(ap)
@@ -74,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
     params = DeltaParams.from_yaml(a.params) if a.params else None
     res = simulate(
         a.controller, a.scenario, a.gains, params, a.trajectory, a.start, a.disturbance, a.seed,
-        a.disturbance_scale, a.duration, a.dt, a.formulation,
+        a.disturbance_scale, a.duration, a.dt, a.formulation, drive_overrides(a),
     )
     print(f"{a.controller}, scenario {a.scenario}, start {a.start}, {a.trajectory}, {a.duration:g} s")
     print(format_metrics(res.metrics()))

@@ -24,6 +24,34 @@ def add_run_options(ap: argparse.ArgumentParser) -> None:
                     help="replace the scenario's own joint-torque disturbance (scenario: keep it)")
     ap.add_argument("--seed", type=int, default=None, help="seed (random disturbance, samplers)")
     ap.add_argument("--disturbance-scale", type=float, default=1.0, help="amplitude scale of the disturbance")
+    add_drive_options(ap)
+
+
+DRIVE_OPTIONS = {  # CLI flag -> Drive field; each overrides the scenario's own value
+    "tau_max": (float, "N m, per-joint torque saturation"),
+    "sample_rate": (float, "Hz, sampled-data control with zero-order hold"),
+    "noise_sigma": (float, "rad, Gaussian noise on measured theta (sampled mode)"),
+    "noise_seed": (int, "seed of the measurement noise"),
+    "encoder_counts": (int, "encoder counts per revolution (sampled mode)"),
+    "velocity": (str, "theta' the law sees: plant or difference (sampled mode)"),
+    "m_load": (float, "kg, plant payload unknown to the controller"),
+    "viscous": (float, "N m s/rad, joint viscous friction"),
+    "coulomb": (float, "N m, joint Coulomb friction (tanh-smoothed)"),
+    "v_max": (float, "rad/s, drive velocity limit"),
+    "soft_start": (float, "s, quintic approach from home before the path"),
+}
+
+
+def add_drive_options(ap: argparse.ArgumentParser) -> None:
+    g = ap.add_argument_group("drive (override the scenario's; see README, Real drives)")
+    for name, (typ, help_) in DRIVE_OPTIONS.items():
+        g.add_argument("--" + name.replace("_", "-"), dest=f"drive_{name}", type=typ, default=None, help=help_)
+    g.add_argument("--delay", dest="drive_delay", action=argparse.BooleanOptionalAction, default=None,
+                   help="one-sample computation delay (sampled mode)")
+
+
+def drive_overrides(a: argparse.Namespace) -> dict:
+    return {k.removeprefix("drive_"): v for k, v in vars(a).items() if k.startswith("drive_") and v is not None}
 
 
 def controller_arg(ap: argparse.ArgumentParser, default: str = "bsmc") -> None:

@@ -64,6 +64,7 @@ class Objective:
     max_torque: float | None = None  # N m, absolute limit; None: the baseline's peak per joint
     duration: float = 10.0  # s
     formulation: str = "ode"  # the reduced model with closed-form FK: same numbers to ~1e-6 rad, 2x faster
+    drive: dict = field(default_factory=dict)  # Drive fields overriding every scenario's
     _loop: ClosedLoop | None = field(default=None, init=False, repr=False)
     _baseline: dict[str, Any] | None = field(default=None, init=False, repr=False)
 
@@ -72,7 +73,7 @@ class Objective:
         if not self.scenarios:
             raise ValueError("--scenario: give at least one scenario")
         for s in self.scenarios:
-            get_scenario(s)
+            self.scenario(s)  # validates the drive overrides too
         if self.cost not in COSTS:
             raise ValueError(f"--cost: expected one of {', '.join(COSTS)}, got {self.cost!r}")
         if not (math.isfinite(self.effort_weight) and self.effort_weight >= 0):
@@ -91,11 +92,15 @@ class Objective:
     @property
     def loop(self) -> ClosedLoop:
         if self._loop is None:
-            self._loop = ClosedLoop(self.controller, trajectory=self.trajectory, formulation=self.formulation)
+            soft = {self.scenario(s).drive.soft_start for s in self.scenarios}
+            if len(soft) > 1:
+                raise ValueError("--scenario: the scenarios ask for different soft starts; tune them apart")
+            self._loop = ClosedLoop(self.controller, trajectory=self.trajectory, formulation=self.formulation,
+                                    soft_start=soft.pop())
         return self._loop
 
     def scenario(self, number: int) -> Scenario:
-        return get_scenario(number, self.disturbance, seed=self.seed)
+        return get_scenario(number, self.disturbance, seed=self.seed, **self.drive)
 
     @property
     def default_gains(self) -> Gains:

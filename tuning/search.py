@@ -22,7 +22,7 @@ from controllers import CONTROLLERS
 from controllers.closed_loop import SimulationError
 from model.dae import FORMULATIONS
 
-from .cli import ArgumentParser, add_run_options, parse_scenario, run_cli
+from .cli import ArgumentParser, add_run_options, drive_overrides, parse_scenario, run_cli
 from .objective import COSTS, Objective
 from .space import SPACES, gains_to_params, params_to_gains
 from .storage import DEFAULT_STORAGE, StorageError, check_storage, open_storage
@@ -45,7 +45,8 @@ from .workers import RunSpec, open_study, reap_stale, run_parallel, run_trials, 
 def build_parser() -> ArgumentParser:
     ap = ArgumentParser(prog="python -m tuning.search", description=__doc__.splitlines()[0])
     ap.add_argument("--controller", default="bsmc", choices=list(CONTROLLERS), help="controller to tune")
-    ap.add_argument("--scenario", type=parse_scenario, nargs="+", required=True, help="one or more of 1 and 2")
+    ap.add_argument("--scenario", type=parse_scenario, nargs="+", required=True,
+                    help="one or more of 1 (nominal), 2 (disturbed), 3 (drive limits), 4 (robust)")
     ap.add_argument("--trials", type=int, default=200, help="new trials this command runs, in total")
     ap.add_argument("--timeout", type=float, default=None, help="stop after this many seconds")
     ap.add_argument("--sampler", choices=SAMPLERS, default=None,
@@ -107,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
         raise ValueError("--multi-objective: needs two or more scenarios, one objective each")
     obj = Objective(
         a.controller, scenarios, a.cost, a.effort_weight, a.trajectory, a.start, a.disturbance,
-        seed=a.seed or 0, max_torque=a.max_torque, formulation=a.formulation,
+        seed=a.seed or 0, max_torque=a.max_torque, formulation=a.formulation, drive=drive_overrides(a),
     )
     study_name = a.study or default_study_name(obj, a.multi_objective)
     export_path = Path(a.export) if a.export else Path("runs") / f"{study_name}.yaml"

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import signal
 import sys
 import threading
@@ -48,7 +49,7 @@ def config(obj: Objective, multi_objective: bool) -> dict[str, Any]:
         "effort_weight": obj.effort_weight, "trajectory": obj.trajectory, "start": obj.start,
         "disturbance": obj.disturbance, "seed_disturbance": obj.seed if obj.disturbance == "random" else None,
         "max_torque": obj.max_torque, "multi_objective": multi_objective, "duration": obj.duration,
-        "formulation": obj.formulation,
+        "formulation": obj.formulation, "drive": dict(sorted(obj.drive.items())),
     }
 
 
@@ -126,6 +127,8 @@ def export(
         "disturbance": effective_disturbance(obj),
         "max_torque": obj.max_torque,
         "formulation": obj.formulation,
+        "drive": {int(s): {k: v for k, v in dataclasses.asdict(obj.scenario(s).drive).items() if v not in (None, False)}
+                  for s in obj.scenarios},
         "trial": int(trial.number),
         "trials_complete": counts(study)["complete"],
     }

@@ -1,0 +1,144 @@
+"""Sampled-data control: the law at a fixed rate, zero-order hold, optional one-sample
+delay, and a drive's sensing (noise, encoder quantisation, difference velocity).
+
+Everything runs in the CasADi graph: one sample is an SX Function (measure, control,
+hold, then M fixed RK4 substeps of the plant with the quadratures), compiled, and
+`mapaccum` iterates it over the horizon with no Python call per sample. The plant
+is the reduced model with closed-form forward kinematics (the `ode` formulation);
+the plant between samples is not stiff, so RK4 at h <= 1 ms is accurate
+(tests: a 20 kHz run approaches the continuous loop within 1e-4 rad).
+
+State carried from sample to sample: plant x = [theta, theta'], 15 quadratures,
+the previous measurement, the filtered velocity and the previous command.
+"""
+
+from __future__ import annotations
+
+import math
+
+import casadi as ca
+import numpy as np
+
+from model.dae import ReducedODE, compiled
+from model.disturbances import disturbance
+from model.scenarios import Scenario
+
+from .drive import applied, friction
+from .results import QUAD_NAMES, CostResult, SimResult
+
+H_MAX = 1e-3  # s, the largest RK4 substep
+N_Y = 1 + 3 * 9  # outputs per substep: t, theta, dtheta, theta_ref, tau, tau_cmd, p, p_ref, d, theta_meas
+
+
+class SampledLoop:
+    """Built from a ClosedLoop (its law, reference and parameter layout) for one rate and horizon."""
+
+    def __init__(self, loop, rate: float, duration: float) -> None:
+        if not (math.isfinite(rate) and rate > 0):
+            raise ValueError(f"sample_rate: expected a positive rate in Hz, got {rate!r}")
+        self.loop, self.rate, self.duration = loop, rate, duration
+        self.Ts = 1.0 / rate
+        self.N = int(round(duration * rate))
+        if abs(self.N * self.Ts - duration) > 1e-9 * max(1.0, duration):
+            raise ValueError(f"duration: {duration} s is not a whole number of samples at {rate:g} Hz")
+        self.M = max(1, math.ceil(self.Ts / H_MAX - 1e-9))
+        self.h = self.Ts / self.M
+        plant = ReducedODE(loop.plant)
+        sym = loop._sym
+        p, k, q, lim, dv = sym["p"], sym["k"], sym["q"], sym["lim"], sym["dv"]
+        extra = ca.SX.sym("sampled", 4)  # delay flag, quantisation step rad, difference-velocity flag, filter alpha
+        X = ca.SX.sym("X", 6 + 15 + 9)
+        U = ca.SX.sym("U", 4)  # t_k, noise (3) rad
+        x, Q = X[0:6], X[6:21]
+        th_prev, v_prev, tau_prev = X[21:24], X[24:27], X[27:30]
+        t_k, noise = U[0], U[1:4]
+        delay, qstep, use_diff, alpha = extra[0], extra[1], extra[2], extra[3]
+
+        theta, dtheta = x[0:3], x[3:6]
+        raw = theta + noise
+        th_meas = ca.if_else(qstep > 0, qstep * ca.floor(raw / ca.fmax(qstep, 1e-300) + 0.5), raw)
+        v_diff = (1 - alpha) * v_prev + alpha * (th_meas - th_prev) / self.Ts
+        v_used = ca.if_else(use_diff > 0, v_diff, dtheta)
+        tau_now = loop.law.law(t_k, th_meas, v_used, k)
+        tau_cmd = ca.if_else(delay > 0, tau_prev, tau_now)  # what the drive holds over this sample
+
+        ref = loop.reference
+
+        def rhs(t, xs):
+            th, dth = xs[0:3], xs[3:6]
+            tau = applied(tau_cmd, dth, dv)
+            xdot = plant.dae(xs, ca.SX(0, 1), tau - friction(dth, dv), disturbance(t, q), dv["phys"])[0]
+            e1 = th - ref.joint(t)[0]
+            excess = ca.fmax(ca.fabs(tau_cmd) - lim, 0.0)
+            qdot = ca.vertcat(e1**2, ca.fabs(e1), t * ca.fabs(e1), tau**2, excess**2)
+            return ca.vertcat(xdot, qdot)
+
+        z = ca.vertcat(x, Q)
+        ys = []
+        for j in range(self.M):
+            t = t_k + j * self.h
+            th, dth = z[0:3], z[3:6]
+            ys.append(ca.vertcat(t, th, dth, ref.joint(t)[0], applied(tau_cmd, dth, dv), tau_cmd,
+                                 loop.plant.fk(th), ref.cartesian(t)[0], disturbance(t, q), th_meas))
+            k1 = rhs(t, z)
+            k2 = rhs(t + self.h / 2, z + self.h / 2 * k1)
+            k3 = rhs(t + self.h / 2, z + self.h / 2 * k2)
+            k4 = rhs(t + self.h, z + self.h * k3)
+            z = z + self.h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        X_next = ca.vertcat(z, th_meas, v_diff, tau_now)
+        P = ca.vertcat(p, extra)
+        step = ca.Function("sample_step", [X, U, P], [X_next, ca.vertcat(*ys), tau_now], ["X", "U", "P"],
+                           ["X_next", "Y", "tau_now"])
+        self.step = compiled(step, loop.options)
+        self.sim = self.step.mapaccum("sampled_sim", self.N, [0], [0])
+        final = ca.vertcat(t_k, theta, dtheta, ref.joint(t_k)[0], applied(tau_now, dtheta, dv), tau_now,
+                           loop.plant.fk(theta), ref.cartesian(t_k)[0], disturbance(t_k, q), th_meas)
+        self.final = ca.Function("final_outputs", [X, U, P], [final])
+
+    def extra(self, scenario: Scenario) -> np.ndarray:
+        d = scenario.drive
+        qstep = 0.0 if d.encoder_counts is None else 2 * math.pi / d.encoder_counts
+        alpha = 1.0 - math.exp(-2 * math.pi * d.velocity_filter_hz * self.Ts)
+        return np.array([1.0 if d.delay else 0.0, qstep, 1.0 if d.velocity == "difference" else 0.0, alpha])
+
+    def noise(self, scenario: Scenario) -> np.ndarray:
+        """(N + 1, 3) rad, seeded; zero without noise."""
+        d = scenario.drive
+        if d.noise_sigma == 0:
+            return np.zeros((self.N + 1, 3))
+        return d.noise_sigma * np.random.default_rng(d.noise_seed).standard_normal((self.N + 1, 3))
+
+    def run(self, gains, scenario: Scenario, start: str = "home", dt: float | None = None, tau_limit=None,
+            offset=None) -> SimResult | CostResult:
+        loop = self.loop
+        p = loop.parameters(gains, scenario, tau_limit)
+        P = np.concatenate([p, self.extra(scenario)])
+        theta0, dtheta0 = loop.start_pose(start, offset)
+        X0 = np.concatenate([theta0, dtheta0, np.zeros(15), theta0, dtheta0, np.zeros(3)])
+        noise = self.noise(scenario)
+        U = np.vstack([np.arange(self.N) * self.Ts, noise[: self.N].T])
+        Xs, Ys, tau_now = self.sim(X0, U, P)
+        Xs, Ys = np.asarray(Xs), np.asarray(Ys)
+        if not np.all(np.isfinite(Xs[:, -1])):
+            from .closed_loop import SimulationError
+
+            raise SimulationError(f"{loop.controller} in scenario {scenario.number} from {start}: the sampled-data "
+                                  "run diverged (non-finite state)")
+        q_end = Xs[6:21, -1]
+        tau0 = np.asarray(tau_now)[:, 0]
+        meta = loop.meta(scenario, start, self.duration)
+        quads = {name: q_end[3 * i : 3 * i + 3] for i, name in enumerate(QUAD_NAMES)}
+        if dt is None:
+            return CostResult(meta=meta, tau0=tau0, **quads)
+        stride = dt / self.h
+        if abs(stride - round(stride)) > 1e-6 or round(stride) < 1:
+            raise ValueError(f"--dt: {dt} s must be a multiple of the sampled loop's step {self.h:g} s")
+        Y = Ys.reshape(N_Y, self.M * self.N, order="F")  # columns: every substep in time order
+        last = np.asarray(self.final(Xs[:, -1], np.r_[self.N * self.Ts, noise[self.N]], P)).ravel()
+        Y = np.hstack([Y, last[:, None]])[:, :: int(round(stride))]
+        parts = [Y[1 + 3 * i : 4 + 3 * i].T for i in range(9)]
+        res = SimResult(meta=meta, tau0=tau0, **quads, t=Y[0], theta=parts[0], dtheta=parts[1], theta_ref=parts[2],
+                        tau=parts[3], tau_cmd=parts[4], p=parts[5], p_ref=parts[6], d=parts[7])
+        res.theta_meas = parts[8]
+        return res
+
