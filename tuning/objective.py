@@ -20,6 +20,7 @@ from controllers.results import SimResult
 from model.dae import FORMULATIONS
 from model.scenarios import Scenario, get_scenario
 
+from .robust import aggregate, draws
 from .space import suggest
 
 COSTS = ("ise", "iae", "itae")
@@ -65,6 +66,9 @@ class Objective:
     duration: float = 10.0  # s
     formulation: str = "ode"  # the reduced model with closed-form FK: same numbers to ~1e-6 rad, 2x faster
     drive: dict = field(default_factory=dict)  # Drive fields overriding every scenario's
+    robust: int = 0  # K > 0: score each scenario over K random draws (tuning.robust), the same for every trial
+    robust_cvar: float | None = None  # alpha: CVaR of the K draws instead of their mean
+    robust_seed: int = 0
     _loop: ClosedLoop | None = field(default=None, init=False, repr=False)
     _baseline: dict[str, Any] | None = field(default=None, init=False, repr=False)
 
@@ -78,6 +82,12 @@ class Objective:
             raise ValueError(f"--cost: expected one of {', '.join(COSTS)}, got {self.cost!r}")
         if not (math.isfinite(self.effort_weight) and self.effort_weight >= 0):
             raise ValueError(f"--effort-weight: expected a number >= 0, got {self.effort_weight!r}")
+        if self.robust < 0:
+            raise ValueError(f"--robust: expected K >= 1 draws, got {self.robust}")
+        if self.robust_cvar is not None and not (0.0 < self.robust_cvar < 1.0 and self.robust):
+            raise ValueError(
+                f"--robust-cvar: expected alpha in (0, 1) together with --robust K, got {self.robust_cvar}"
+            )
         if self.formulation not in FORMULATIONS:
             raise ValueError(f"--formulation: expected one of {', '.join(FORMULATIONS)}, got {self.formulation!r}")
         if self.max_torque is not None and not (math.isfinite(self.max_torque) and self.max_torque > 0):
@@ -102,18 +112,27 @@ class Objective:
     def scenario(self, number: int) -> Scenario:
         return get_scenario(number, self.disturbance, seed=self.seed, **self.drive)
 
+    def scenario_draws(self, number: int) -> list[Scenario]:
+        """The scenario itself, or its K robust draws (common random numbers)."""
+        sc = self.scenario(number)
+        if not self.robust:
+            return [sc]
+        return [d.apply(sc) for d in draws(self.robust, self.robust_seed)]
+
     @property
     def default_gains(self) -> Gains:
         return get_controller(self.controller).default_gains()
 
     def baseline(self) -> dict[str, Any]:
-        """The default gains' peak |tau_cmd| per joint (t = 0 included) and effort, per scenario."""
+        """The default gains' peak |tau_cmd| per joint (t = 0 included; the largest over the robust
+        draws) and effort (their mean), per scenario."""
         if self._baseline is None:
             peaks, efforts = {}, {}
             for s in self.scenarios:
-                res = self.loop.run(self.default_gains, self.scenario(s), self.start, self.duration, dt=BASELINE_DT)
-                peaks[s] = np.max(np.abs(res.tau_cmd), axis=0).tolist()
-                efforts[s] = float(np.sum(res.effort))
+                runs = [self.loop.run(self.default_gains, sc, self.start, self.duration, dt=BASELINE_DT)
+                        for sc in self.scenario_draws(s)]
+                peaks[s] = np.max([np.max(np.abs(r.tau_cmd), axis=0) for r in runs], axis=0).tolist()
+                efforts[s] = float(np.mean([np.sum(r.effort) for r in runs]))
             self._baseline = {"peak": peaks, "effort": efforts}
             self.loop.integrator(self.duration)  # build the cost-only integrator now, not in trial 0
         return self._baseline
@@ -129,22 +148,29 @@ class Objective:
         per, cost, eff, cons, tau0 = {}, {}, {}, {}, {}
         for s in self.scenarios:
             lim = self.limit(s)
-            try:
-                r = self.loop.run(gains, self.scenario(s), self.start, self.duration, tau_limit=lim)
-            except SimulationError as exc:
-                raise TrialFailed(str(exc)) from None
-            c = r.cost(self.cost)
-            e = float(np.sum(r.effort))
-            if not (math.isfinite(c) and math.isfinite(e)):
-                raise TrialFailed(f"scenario {s}: non-finite cost ({c}) or effort ({e})")
-            term = c
-            if self.effort_weight > 0:
-                term += self.effort_weight * e / self.baseline()["effort"][s]
-            per[s], cost[s], eff[s] = term, c, e
-            # sqrt of the excess quadrature, (N m) s^0.5, plus any excess at t = 0 itself
-            over0 = float(np.max(np.abs(r.tau0) - lim))
-            # (a quadrature of a non-negative integrand can come out at -1e-17)
-            cons[s] = float(math.sqrt(max(float(np.sum(r.excess)), 0.0)) + max(over0, 0.0))
+            terms, cs, es, cons_s = [], [], [], []
+            for sc in self.scenario_draws(s):
+                try:
+                    r = self.loop.run(gains, sc, self.start, self.duration, tau_limit=lim)
+                except SimulationError as exc:
+                    raise TrialFailed(str(exc)) from None
+                c = r.cost(self.cost)
+                e = float(np.sum(r.effort))
+                if not (math.isfinite(c) and math.isfinite(e)):
+                    raise TrialFailed(f"scenario {s}: non-finite cost ({c}) or effort ({e})")
+                term = c
+                if self.effort_weight > 0:
+                    term += self.effort_weight * e / self.baseline()["effort"][s]
+                terms.append(term)
+                cs.append(c)
+                es.append(e)
+                # sqrt of the excess quadrature, (N m) s^0.5, plus any excess at t = 0 itself
+                # (a quadrature of a non-negative integrand can come out at -1e-17)
+                over0 = float(np.max(np.abs(r.tau0) - lim))
+                cons_s.append(float(math.sqrt(max(float(np.sum(r.excess)), 0.0)) + max(over0, 0.0)))
+            per[s] = aggregate(terms, self.robust_cvar)
+            cost[s], eff[s] = aggregate(cs, self.robust_cvar), float(np.mean(es))
+            cons[s] = max(cons_s)  # feasible only if every draw keeps the limit
             tau0[s] = [float(v) for v in r.tau0]
         return Evaluation(per, cost, eff, cons, tau0)
 

@@ -62,6 +62,10 @@ def build_parser() -> ArgumentParser:
     ap.add_argument("--study", default=None, help="study name (default derived, e.g. bsmc-s2-ise)")
     ap.add_argument("--export", default=None, help="gains YAML to write (default runs/<study>.yaml)")
     ap.add_argument("--no-summary", action="store_true", help="skip the baseline-against-best replay table")
+    ap.add_argument("--robust", type=int, default=0, metavar="K",
+                    help="score each scenario by the mean over K random draws (payload, disturbance phase, noise seed)")
+    ap.add_argument("--robust-cvar", type=float, default=None, metavar="ALPHA",
+                    help="with --robust: the mean of the worst (1 - ALPHA) share of the draws (CVaR) instead")
     ap.add_argument("--workers", type=int, default=1, help="worker processes on this machine (each its own integrator)")
     ap.add_argument("--heartbeat", type=float, default=2.0, help="seconds between worker heartbeats")
     ap.add_argument("--grace", type=float, default=10.0,
@@ -109,6 +113,7 @@ def main(argv: list[str] | None = None) -> int:
     obj = Objective(
         a.controller, scenarios, a.cost, a.effort_weight, a.trajectory, a.start, a.disturbance,
         seed=a.seed or 0, max_torque=a.max_torque, formulation=a.formulation, drive=drive_overrides(a),
+        robust=a.robust, robust_cvar=a.robust_cvar, robust_seed=a.seed or 0,
     )
     study_name = a.study or default_study_name(obj, a.multi_objective)
     export_path = Path(a.export) if a.export else Path("runs") / f"{study_name}.yaml"

@@ -33,6 +33,10 @@ def default_study_name(obj: Objective, multi_objective: bool) -> str:
         name += f"-w{obj.effort_weight:g}"
     if obj.max_torque is not None:
         name += f"-max{obj.max_torque:g}"
+    if obj.robust:
+        name += f"-robust{obj.robust}" + (f"-cvar{obj.robust_cvar:g}" if obj.robust_cvar is not None else "")
+    if obj.drive:
+        name += "-" + "-".join(f"{k}{v}" for k, v in sorted(obj.drive.items()))
     if obj.trajectory != "figure8":
         name += f"-{obj.trajectory}"
     if obj.start != "home":
@@ -50,6 +54,7 @@ def config(obj: Objective, multi_objective: bool) -> dict[str, Any]:
         "disturbance": obj.disturbance, "seed_disturbance": obj.seed if obj.disturbance == "random" else None,
         "max_torque": obj.max_torque, "multi_objective": multi_objective, "duration": obj.duration,
         "formulation": obj.formulation, "drive": dict(sorted(obj.drive.items())),
+        "robust": obj.robust, "robust_cvar": obj.robust_cvar, "robust_seed": obj.robust_seed if obj.robust else None,
     }
 
 
@@ -129,6 +134,8 @@ def export(
         "formulation": obj.formulation,
         "drive": {int(s): {k: v for k, v in dataclasses.asdict(obj.scenario(s).drive).items() if v not in (None, False)}
                   for s in obj.scenarios},
+        "robust": ({"draws": obj.robust, "cvar": obj.robust_cvar, "seed": obj.robust_seed,
+                    "common_random_numbers": True} if obj.robust else None),
         "trial": int(trial.number),
         "trials_complete": counts(study)["complete"],
     }

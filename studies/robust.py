@@ -1,0 +1,109 @@
+"""`python -m studies.robust`: a controller over random draws of payload, disturbance phase and noise.
+
+One ClosedLoop serves every sample: the draws change parameters and inputs, nothing
+is rebuilt. Prints metric quantiles (5/50/95 %) per joint; writes a CSV of every
+sample and a histogram PNG.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from tqdm import tqdm
+
+from controllers.closed_loop import ClosedLoop
+from model.params import write_text_atomic
+from model.scenarios import get_scenario
+from tuning.cli import ArgumentParser, controller_arg, parse_scenario, run_cli
+from tuning.gains_io import load_gains
+from tuning.robust import draws
+from tuning.tables import format_table
+
+from .plots import plt, save
+
+METRICS = ("ise", "rms_err_after_1s", "max_err_after_1s", "convergence_time", "peak_tau", "rms_tau_after_1s",
+           "chattering", "saturated_fraction")
+
+
+def robust_samples(controller: str, scenario: int, n: int, seed: int, gains_path: str | None = None,
+                   duration: float = 10.0) -> pd.DataFrame:
+    gains = load_gains(gains_path, controller=controller).gains if gains_path else None
+    base = get_scenario(scenario)
+    loop = ClosedLoop(controller, soft_start=base.drive.soft_start)
+    rows = []
+    for i, d in enumerate(tqdm(draws(n, seed), file=sys.stderr, unit="sample", mininterval=0.5)):
+        res = loop.run(gains, d.apply(base), duration=duration, dt=1e-3)
+        m = res.metrics()
+        m.insert(0, "sample", i)
+        m["m_load"], m["noise_seed"] = d.m_load, d.noise_seed
+        for j in range(3):
+            m[f"phase{j + 1}"] = d.phase[j]
+        rows.append(m)
+    return pd.concat(rows, ignore_index=True)
+
+
+def quantiles(samples: pd.DataFrame) -> pd.DataFrame:
+    """5/50/95 % per metric and joint; a joint that never converged counts as +inf ("never")."""
+    rows = []
+    for metric in METRICS:
+        for j, g in samples.groupby("joint"):
+            v = g[metric].to_numpy(float)
+            if metric == "convergence_time":
+                v = np.where(np.isnan(v), np.inf, v)
+            q = np.quantile(v, [0.05, 0.5, 0.95], method="inverted_cdf")
+            rows.append({"metric": metric, "joint": j, "q05": q[0], "q50": q[1], "q95": q[2]})
+    out = pd.DataFrame(rows)
+    return out.replace(np.inf, np.nan)
+
+
+def histogram(samples: pd.DataFrame, path, title: str) -> Path:
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4))
+    per = samples.groupby("sample").agg(ise=("ise", "sum"), rms=("rms_err_after_1s", "max"),
+                                        peak=("peak_tau", "max"), m_load=("m_load", "first"))
+    axes[0].hist(per["ise"], bins=20)
+    axes[0].set(xlabel="ISE, sum over joints [rad^2 s]", ylabel="samples")
+    axes[1].hist(1e3 * per["rms"], bins=20)
+    axes[1].set(xlabel="RMS error after 1 s, worst joint [mrad]")
+    axes[2].scatter(per["m_load"], 1e3 * per["rms"], s=10)
+    axes[2].set(xlabel="payload m_load [kg]", ylabel="RMS error after 1 s [mrad]")
+    fig.suptitle(title)
+    fig.tight_layout()
+    return save(fig, path)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = ArgumentParser(prog="python -m studies.robust", description=__doc__.splitlines()[0])
+    controller_arg(ap)
+    ap.add_argument("--gains", help="gains YAML")
+    ap.add_argument("--scenario", type=parse_scenario, default=4)
+    ap.add_argument("--samples", type=int, default=100)
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--duration", type=float, default=10.0)
+    ap.add_argument("--out", default="runs/robust")
+    a = ap.parse_args(argv)
+    if a.samples < 1:
+        raise ValueError(f"--samples: expected at least 1, got {a.samples}")
+    if a.gains:
+        load_gains(a.gains, controller=a.controller)
+    t0 = time.perf_counter()
+    samples = robust_samples(a.controller, a.scenario, a.samples, a.seed, a.gains, a.duration)
+    q = quantiles(samples)
+    label = Path(a.gains).stem if a.gains else "default gains"
+    print(f"{a.controller} ({label}), scenario {a.scenario}, {a.samples} samples (seed {a.seed}), "
+          f"{time.perf_counter() - t0:.1f} s")
+    print(format_table(q))
+    out = Path(a.out)
+    stem = f"{a.controller}-s{a.scenario}-{label.replace(' ', '_')}"
+    write_text_atomic(out / f"{stem}.csv", samples.to_csv(index=False))
+    write_text_atomic(out / f"{stem}-quantiles.csv", q.to_csv(index=False))
+    png = histogram(samples, out / f"{stem}.png", f"{a.controller} ({label}), scenario {a.scenario}")
+    print(f"wrote {out / f'{stem}.csv'}\nwrote {out / f'{stem}-quantiles.csv'}\nwrote {png}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(run_cli(main))
