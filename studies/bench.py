@@ -156,6 +156,56 @@ def bench_workers(n_trials: int, pg_url: str | None) -> pd.DataFrame:
     return df
 
 
+def python_loop_sampled(loop: ClosedLoop, scenario, rate: float = 1000.0, duration: float = 10.0) -> float:
+    """What the mapaccum replaces: one integrator call per sample from Python (10-s run, s)."""
+    import casadi as ca
+
+    from controllers.drive import N_DRIVE, applied, friction, split
+    from model.dae import ReducedODE, make_integrator
+    from model.disturbances import disturbance
+
+    plant = ReducedODE(loop.plant)
+    t, x = ca.SX.sym("t"), ca.SX.sym("x", 6)
+    nq = len(scenario.disturbance.vector())
+    tk, tau, q, dvec = ca.SX.sym("tk"), ca.SX.sym("tau", 3), ca.SX.sym("q", nq), ca.SX.sym("dv", N_DRIVE)
+    dv = split(dvec)
+    ode = plant.dae(x, ca.SX(0, 1), applied(tau, x[3:6], dv) - friction(x[3:6], dv), disturbance(t + tk, q),
+                    dv["phys"])[0]
+    Ts = 1.0 / rate
+    F = make_integrator("one_sample", {"t": t, "x": x, "z": ca.SX(0, 1), "p": ca.vertcat(tk, tau, q, dvec),
+                                       "ode": ode}, [Ts], loop.options)
+    p = loop.parameters(loop.gains_cls(), scenario)
+    nk = loop.gains_cls.size()
+    k, qv, dvv = p[:nk], p[nk:nk + nq], p[-N_DRIVE:]
+    x0 = np.concatenate(loop.start_pose("home"))
+    t0 = time.perf_counter()
+    xk, held = x0, np.zeros(3)
+    for i in range(int(round(duration * rate))):
+        now = np.asarray(loop.law.law(i * Ts, xk[:3], xk[3:], k)).ravel()
+        xk = np.asarray(F(x0=xk, p=np.concatenate([[i * Ts], held, qv, dvv]))["xf"]).ravel()
+        held = now  # one-sample delay, as in scenario 3
+    return time.perf_counter() - t0
+
+
+def bench_sampled(repeat: int, python_loop: bool) -> pd.DataFrame:
+    from model.scenarios import get_scenario
+
+    rows = []
+    loop = ClosedLoop("bsmc")
+    for sc in (3, 4):
+        s = get_scenario(sc)
+        loop.run(scenario=s)
+        med, lo, hi = timed(lambda s=s: loop.run(scenario=s), repeat)
+        rows.append({"what": f"scenario {sc}: 1 kHz, mapaccum, compiled", "median [ms]": 1e3 * med,
+                     "min [ms]": 1e3 * lo, "max [ms]": 1e3 * hi})
+    if python_loop:
+        s = get_scenario(3)
+        ts = [python_loop_sampled(loop, s) for _ in range(2)]
+        rows.append({"what": "scenario 3: Python loop, one CVODES call per sample", "median [ms]": 1e3 * np.median(ts),
+                     "min [ms]": 1e3 * min(ts), "max [ms]": 1e3 * max(ts)})
+    return pd.DataFrame(rows)
+
+
 def bench_build(repeat: int) -> pd.DataFrame:
     """Graph build of the model and each DAE formulation, and of one closed-loop integrator."""
     from model import DeltaRobot
@@ -222,6 +272,9 @@ def main(argv: list[str] | None = None) -> int:
     if not a.no_interpreted:
         runs = pd.concat([runs, bench_runs(max(3, repeat // 3), False, ("reduced",))], ignore_index=True)
     print(format_table(runs, nan="-"))
+    print("\nsampled-data control: BSMC, 10 s at 1 kHz", file=sys.stderr)
+    samp = bench_sampled(repeat, python_loop=not a.quick)
+    print(format_table(samp, nan="-"))
     print("\nscaling: BSMC, scenario 2", file=sys.stderr)
     print(format_table(bench_scaling(repeat), nan="-"))
     base = None
@@ -256,6 +309,10 @@ def main(argv: list[str] | None = None) -> int:
         if len(sel):
             print(f"speedup_vs_scipy_bsmc_s2_ode: {float(sel['ratio'].min()):.0f}")
             print(f"speedup_vs_scipy_bsmc_s2_reduced: {float(sel['ratio vs reduced'].min()):.0f}")
+    print(f"sampled_1khz_10s_ms: {float(samp['median [ms]'].iloc[0]):.1f}")
+    if len(samp) > 2:
+        ms = samp["median [ms]"]
+        print(f"mapaccum_speedup_vs_python_loop: {float(ms.iloc[2] / ms.iloc[0]):.1f}")
     print(f"trials_per_s_default_storage: {float(tun['trials/s'].iloc[0]):.1f}")
     for label, key in (("journal file (default)", "journal"), ("postgresql", "postgres")):
         w = work[(work.storage == label) & (work.workers == 2)]
