@@ -149,10 +149,15 @@ def bench_workers(n_trials: int, pg_url: str | None) -> pd.DataFrame:
                                  "--storage", url, "--study", name, "--export", str(Path(tmp) / f"{name}.yaml"),
                                  "--no-summary"])
                 wall = time.perf_counter() - t0
+                ts = optuna.load_study(study_name=name, storage=open_storage(url)).get_trials(deepcopy=False)
+                span = (max(t.datetime_complete for t in ts if t.datetime_complete)
+                        - min(t.datetime_start for t in ts if t.datetime_start)).total_seconds()
                 rows.append({"storage": label, "workers": workers, "trials": n_trials, "rc": rc, "wall [s]": wall,
-                             "trials/s": n_trials / wall})
+                             "trials/s": n_trials / wall, "trials/s, first to last trial": n_trials / span})
     df = pd.DataFrame(rows)
     df["speedup"] = df["trials/s"] / df.groupby("storage")["trials/s"].transform("first")
+    first = df.groupby("storage")["trials/s, first to last trial"].transform("first")
+    df["speedup, first to last"] = df["trials/s, first to last trial"] / first
     return df
 
 
@@ -318,6 +323,7 @@ def main(argv: list[str] | None = None) -> int:
         w = work[(work.storage == label) & (work.workers == 2)]
         if len(w):
             print(f"two_worker_speedup_{key}: {float(w['speedup'].iloc[0]):.2f}")
+            print(f"two_worker_speedup_{key}_first_to_last_trial: {float(w['speedup, first to last'].iloc[0]):.2f}")
     return 0
 
 

@@ -163,8 +163,7 @@ def main(argv: list[str] | None = None) -> int:
                 bar.set_postfix_str(f"best {sum(best.values):.5g} (trial {best.number})", refresh=False)
 
     with stop:  # held to the end, so that a late Ctrl-C cannot interrupt the export
-        if a.workers == 1:
-            obj.baseline()  # build the loop and the baseline limits before the clock starts
+        obj.baseline()  # the limits, once, before the clock starts (the workers inherit them)
         bar = tqdm(total=a.trials, file=sys.stderr, unit="trial", mininterval=0.5, dynamic_ncols=True)
         t0 = time.perf_counter()
         deadline = time.time() + a.timeout if a.timeout else float("inf")
@@ -181,7 +180,6 @@ def main(argv: list[str] | None = None) -> int:
             reap_stale(study, spec.grace, run_id=spec.run_id)  # the workers are gone
             missing = a.trials - trials_of_run(study, spec.run_id)
             if missing > 0 and not interrupted and time.time() < deadline:
-                obj.baseline()
                 used[0] = a.trials - missing  # slots a dead worker claimed but never used
                 interrupted = run_trials(study, spec, claim, stop, progress)
         else:

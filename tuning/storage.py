@@ -8,14 +8,43 @@
 
 from __future__ import annotations
 
+import fcntl
+import json
 import os
 from pathlib import Path
 
 import optuna
 from optuna.storages import JournalStorage, RDBStorage
-from optuna.storages.journal import JournalFileBackend, JournalFileOpenLock
+from optuna.storages.journal import JournalFileBackend
 
 DEFAULT_STORAGE = "journal:runs/optuna-journal.log"
+
+
+class FlockJournalFile(JournalFileBackend):
+    """Optuna's journal file with a blocking fcntl lock and no fsync per record.
+
+    Optuna's own file locks poll with exponential back-off (up to 1 s), so two busy
+    workers mostly wait, and it fsyncs every record (a trial writes about 30). Here a
+    writer blocks on flock(2), which the kernel hands over at once, and each record
+    is flushed to the OS: a killed worker loses nothing it wrote; only an OS crash
+    could drop the last records, and a torn last line is skipped on replay.
+    Measured on the 2-core machine: see README, Benchmarks.
+    """
+
+    def __init__(self, file_path: str) -> None:
+        super().__init__(file_path)
+        self._flock_path = file_path + ".flock"
+
+    def append_logs(self, logs):
+        text = "\n".join(json.dumps(log, separators=(",", ":")) for log in logs) + "\n"
+        with open(self._flock_path, "a") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            try:
+                with open(self._file_path, "ab") as f:
+                    f.write(text.encode("utf-8"))
+                    f.flush()
+            finally:
+                fcntl.flock(lock, fcntl.LOCK_UN)
 
 
 class StorageError(ValueError):
@@ -56,7 +85,7 @@ def open_storage(url: str, heartbeat_interval: int | None = None, grace_period: 
         if url.startswith("journal:") or url.endswith(".log"):
             path = Path(url.removeprefix("journal:"))
             path.parent.mkdir(parents=True, exist_ok=True)
-            return JournalStorage(JournalFileBackend(str(path), lock_obj=JournalFileOpenLock(str(path))))
+            return JournalStorage(FlockJournalFile(str(path)))
         if url.startswith("sqlite:///"):
             Path(url.removeprefix("sqlite:///")).parent.mkdir(parents=True, exist_ok=True)
         kw = {}

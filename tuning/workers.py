@@ -30,6 +30,11 @@ from .objective import Objective, TrialFailed
 from .storage import open_storage
 from .study import GracefulStop, derived_seed, make_sampler
 
+# fork: the workers start in milliseconds with the parent's modules and compiled integrators
+# copied, not shared (the parent calls no integrator while they run). spawn is the fallback
+# where fork does not exist.
+START_METHOD = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
+
 
 @dataclass
 class RunSpec:
@@ -156,7 +161,9 @@ def _worker(spec: RunSpec, index: int, counter, limit: int, deadline: float, hal
     stop = GracefulStop(restore=False)
     with stop:
         study = open_study(spec, index)
-        spec.objective.baseline()  # each process builds its own integrators
+        obj = spec.objective  # arrives with the parent's baseline limits, without integrators
+        obj.baseline()
+        obj.loop.integrator(obj.duration)  # each process builds (or loads from the JIT cache) its own
 
         def claim() -> bool:
             if halt.is_set() or time.time() > deadline:
@@ -177,7 +184,7 @@ def _worker(spec: RunSpec, index: int, counter, limit: int, deadline: float, hal
 def run_parallel(spec: RunSpec, n_trials: int, workers: int, timeout: float | None, stop: GracefulStop,
                  progress: Callable[[int], None]) -> bool:
     """N worker processes on the study; returns True when interrupted."""
-    ctx = mp.get_context("spawn")  # no CasADi state crosses a fork
+    ctx = mp.get_context(START_METHOD)
     counter, done = ctx.Value("i", 0), ctx.Value("i", 0)
     halt = ctx.Event()
     deadline = time.time() + timeout if timeout else float("inf")
