@@ -104,20 +104,24 @@ class DeltaParams:
 
     @classmethod
     def from_yaml(cls, path: str | os.PathLike[str]) -> DeltaParams:
-        path = Path(path)
-        try:
-            data = yaml.safe_load(path.read_text())
-        except OSError as exc:
-            raise ParamsError(f"{path}: cannot read ({exc.strerror})") from None
-        except yaml.YAMLError as exc:
-            raise ParamsError(f"{path}: not valid YAML ({exc.__class__.__name__})") from None
-        return cls.from_dict(data, source=str(path))
+        return cls.from_dict(read_yaml(path, ParamsError), source=str(path))
 
     def to_yaml(self, path: str | os.PathLike[str]) -> None:
         write_text_atomic(Path(path), yaml.safe_dump(self.to_dict(), sort_keys=False))
 
     def replace(self, **changes: float) -> DeltaParams:
         return dataclasses.replace(self, **changes)
+
+
+def read_yaml(path: str | os.PathLike[str], error: type[ValueError]) -> Any:
+    """The parsed file, or `error` with a one-line message naming the file."""
+    path = Path(path)
+    try:
+        return yaml.safe_load(path.read_text())
+    except OSError as exc:
+        raise error(f"{path}: cannot read ({exc.strerror})") from None
+    except yaml.YAMLError as exc:
+        raise error(f"{path}: not valid YAML ({exc.__class__.__name__})") from None
 
 
 def write_text_atomic(path: Path, text: str) -> None:

@@ -296,7 +296,7 @@ def main(argv: list[str] | None = None) -> int:
     wt = 100 if a.quick else 400
     print(f"\nparallel workers, {wt}-trial BSMC study, scenario 2, TPE (whole command, worker start-up included)",
           file=sys.stderr)
-    work = bench_workers(wt, a.postgres)
+    work = bench_workers(wt, None if a.quick else a.postgres)  # PostgreSQL alone takes a minute
     print(format_table(work, nan="-"))
 
     def med(c, s, jit=True, form="reduced"):

@@ -17,7 +17,7 @@ import yaml
 
 from controllers import CONTROLLERS, Gains, get_controller
 from model import DeltaParams
-from model.params import write_text_atomic
+from model.params import read_yaml, write_text_atomic
 
 TOP_KEYS = ("controller", "gains", "tuned", "model")
 
@@ -61,12 +61,7 @@ def _plain(obj: Any) -> Any:
 def load_gains(path: str | os.PathLike[str], controller: str | None = None) -> GainsFile:
     """Load and validate; `controller` is the one the caller expects (None: any)."""
     path = Path(path)
-    try:
-        doc = yaml.safe_load(path.read_text())
-    except OSError as exc:
-        raise GainsFileError(f"{path}: cannot read ({exc.strerror})") from None
-    except yaml.YAMLError as exc:
-        raise GainsFileError(f"{path}: not valid YAML ({exc.__class__.__name__})") from None
+    doc = read_yaml(path, GainsFileError)
     if not isinstance(doc, dict):
         raise GainsFileError(f"{path}: expected a mapping with keys {', '.join(TOP_KEYS)}")
     unknown = sorted(set(map(str, doc)) - set(TOP_KEYS))
