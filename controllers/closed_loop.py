@@ -98,13 +98,15 @@ class ClosedLoop:
             ["theta", "dtheta", "theta_ref", "tau", "tau_cmd", "platform", "platform_ref", "d"],
         )
         self._integrators: dict[tuple, ca.Function] = {}
+        self._sampled: dict[tuple, object] = {}  # SampledLoop per (rate, duration)
         self._outputs_fast: ca.Function | None = None  # compiled on the first dense run
         self._outputs_maps: dict[int, ca.Function] = {}
         self.build_time = time.perf_counter() - t_build  # s, graph only; integrators are built on first use
 
     # ------------------------------------------------------------------ building
     def integrator(self, duration: float, dt: float | None = None) -> ca.Function:
-        """The IDAS integrator for [0, duration], with output every dt (or only at the end)."""
+        """The integrator (IDAS; CVODES for the ode formulation) for [0, duration], with output
+        every dt (or only at the end)."""
         key = (float(duration), None if dt is None else float(dt))
         F = self._integrators.get(key)
         if F is None:
@@ -162,10 +164,10 @@ class ClosedLoop:
         """The sampled-data loop at `rate` Hz over `duration` s (built once, then cached)."""
         from .sampled import SampledLoop
 
-        key = ("sampled", float(rate), float(duration))
-        if key not in self._integrators:
-            self._integrators[key] = SampledLoop(self, float(rate), float(duration))
-        return self._integrators[key]
+        key = (float(rate), float(duration))
+        if key not in self._sampled:
+            self._sampled[key] = SampledLoop(self, float(rate), float(duration))
+        return self._sampled[key]
 
     # ------------------------------------------------------------------ running
     def run(

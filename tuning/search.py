@@ -25,7 +25,7 @@ from model.dae import FORMULATIONS
 from .cli import ArgumentParser, add_run_options, drive_overrides, parse_scenario, run_cli
 from .objective import COSTS, Objective
 from .space import SPACES, gains_to_params, params_to_gains
-from .storage import DEFAULT_STORAGE, StorageError, check_storage, open_storage
+from .storage import DEFAULT_STORAGE, check_storage, open_storage
 from .study import (
     CONSTRAINT_AWARE,
     MULTI_OBJECTIVE,
@@ -135,8 +135,6 @@ def main(argv: list[str] | None = None) -> int:
     except KeyError:
         study = optuna.create_study(study_name=study_name, storage=storage, directions=directions)
         study.set_user_attr("config", cfg)
-    except StorageError:
-        raise
     n_existing = len(study.get_trials(deepcopy=False))
     study.set_user_attr("sampler", sampler_name)
     if n_existing == 0:
@@ -223,6 +221,7 @@ def report(a, obj: Objective, study: optuna.Study, stop: GracefulStop, export_pa
             interrupted = True
     print(f"best value {sum(best.values):.6g} (trial {best.number}); gains: {export_path}")
     return 1 if interrupted else 0
+
 
 if __name__ == "__main__":
     rc = run_cli(main)
