@@ -98,7 +98,7 @@ def simulate_open_loop(
         try:
             out = F(x0=xk, z0=zk, p=t0v)
         except RuntimeError as exc:
-            _raise_if_singular(form, ts, xs, zs)
+            _raise_if_singular(form, ts[-1], xs[-1], zs[-1])
             raise IntegrationError(f"IDAS failed between t = {t0v:.4f} s and {t0v + chunk * dt:.4f} s: {exc}") from None
         X = np.asarray(out["xf"]).T
         Z = np.asarray(out["zf"]).T
@@ -108,21 +108,19 @@ def simulate_open_loop(
             zs.append(Z[k])
             ts.append(t0v + grid[k])
             if watch:
-                _raise_if_singular(form, ts[-1:], xs[-1:], zs[-1:])
+                _raise_if_singular(form, ts[-1], xs[-1], zs[-1])
         xk, zk = X[chunk - 1], Z[chunk - 1]
         t0v += chunk * dt
         done += take
     return _collect(form, np.array(ts), np.array(xs), np.array(zs))
 
 
-def _raise_if_singular(form: Formulation, ts, xs, zs) -> None:
-    for tk, xk, zk in zip(reversed(ts), reversed(xs), reversed(zs)):
-        th = np.asarray(xk)[form.i_theta]
-        p = np.asarray(form.platform(np.asarray(xk), np.asarray(zk))).ravel()
-        m = form.robot.singularity_measure(th, p)
-        if not m <= SINGULAR_COND:
-            raise SingularPoseError(tk, th, p, m)
-        return
+def _raise_if_singular(form: Formulation, tk: float, xk, zk) -> None:
+    th = np.asarray(xk)[form.i_theta]
+    p = np.asarray(form.platform(np.asarray(xk), np.asarray(zk))).ravel()
+    m = form.robot.singularity_measure(th, p)
+    if not m <= SINGULAR_COND:
+        raise SingularPoseError(tk, th, p, m)
 
 
 def _collect(form: Formulation, t: np.ndarray, X: np.ndarray, Z: np.ndarray) -> OpenLoopResult:

@@ -13,7 +13,7 @@ from controllers.closed_loop import ClosedLoop
 from controllers.lyapunov import errors_along, v2dot
 from model.params import write_text_atomic
 from tuning.cli import ArgumentParser, run_cli
-from tuning.tables import format_table
+from tuning.tables import format_table, to_markdown
 
 from .plots import plt, save
 
@@ -184,9 +184,9 @@ def main(argv: list[str] | None = None) -> int:
     files += apaths
     md = ["# Convergence times (|e1| stays below 2 mrad), measured against the paper", "",
           "From home at rest, 10 s, default gains (README). NaN: never converges.", "",
-          conv.to_markdown(index=False, floatfmt=".4g") if _has_tabulate() else format_table(conv), "",
+          to_markdown(conv), "",
           "# Lyapunov audit (design.md Sec. 5)", "",
-          audit.to_markdown(index=False, floatfmt=".4g") if _has_tabulate() else format_table(audit), ""]
+          to_markdown(audit, nan="-"), ""]
     write_text_atomic(out / "convergence.md", "\n".join(md))
     files.append(out / "convergence.md")
     print(format_table(conv))
@@ -195,14 +195,6 @@ def main(argv: list[str] | None = None) -> int:
     for f in files:
         print(f"wrote {f}")
     return 0
-
-
-def _has_tabulate() -> bool:
-    try:
-        import tabulate  # noqa: F401
-    except ImportError:
-        return False
-    return True
 
 
 if __name__ == "__main__":
