@@ -144,13 +144,15 @@ class ClosedLoop:
             theta0 = theta0 + np.broadcast_to(np.asarray(offset, float), (3,))
         return theta0, dtheta0
 
-    def initial_state(self, start: str, p: np.ndarray, offset=None) -> tuple[np.ndarray, np.ndarray]:
+    def initial_state(self, start: str, p: np.ndarray, offset=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """x0, z0 (consistent) and the command at t = 0, tau_cmd(0) (3,) N m."""
         theta0, dtheta0 = self.start_pose(start, offset)
         x_probe = np.zeros(self.form.nx)
         x_probe[self.form.i_theta], x_probe[self.form.i_dtheta] = theta0, dtheta0
         outs = self.outputs(0.0, x_probe, np.zeros(self.form.nz), p)
-        phys = p[sum(self._np[:3]):][:3]
-        return self.form.initial(theta0, dtheta0, np.asarray(outs[3]).ravel(), np.asarray(outs[7]).ravel(), phys)
+        phys = p[sum(self._np[:3]):][:3]  # the drive vector starts with the plant's masses
+        x0, z0 = self.form.initial(theta0, dtheta0, np.asarray(outs[3]).ravel(), np.asarray(outs[7]).ravel(), phys)
+        return x0, z0, np.asarray(outs[4]).ravel()  # the law sees theta, theta' only: same as at (x0, z0)
 
     def meta(self, scenario: Scenario, start: str, duration: float) -> dict:
         return {
@@ -196,7 +198,7 @@ class ClosedLoop:
         if dt is not None and not (np.isfinite(dt) and 0 < dt <= duration):
             raise ValueError(f"dt: expected 0 < dt <= duration, got {dt!r}")
         p = self.parameters(gains, scenario, tau_limit)
-        x0, z0 = self.initial_state(start, p, offset)
+        x0, z0, tau0 = self.initial_state(start, p, offset)
         F = self.integrator(duration, dt)
         try:
             out = F(x0=x0, z0=z0, p=p)
@@ -213,7 +215,6 @@ class ClosedLoop:
             )
         q = np.asarray(out["qf"])
         q_end = q[:, -1]
-        tau0 = np.asarray(self.outputs(0.0, x0, z0, p)[4]).ravel()
         meta = self.meta(scenario, start, duration)
         quads = {name: q_end[3 * i : 3 * i + 3] for i, name in enumerate(QUAD_NAMES)}
         if dt is None:
