@@ -285,9 +285,11 @@ def test_double_sigint_aborts_the_running_trial(tmp_path, cli_env):
     ts = trials_of(url, "abort")
     assert len(ts) == 1, [t.state for t in ts]  # nothing ran after the abort
     assert ts[0].state == TrialState.FAIL, ts[0].state
-    ran = (ts[0].datetime_complete - ts[0].datetime_start).total_seconds()
-    # aborted within a draw, not after the 16 draws a trial takes (the dense baseline takes about twice that)
-    assert ran < 0.25 * baseline_wall, (ran, baseline_wall)
+    # Aborted within a draw, not after the 16 draws a trial takes (the dense baseline takes about twice that).
+    # Timed from the second Ctrl-C, not from the trial's start: on a loaded machine the first Ctrl-C's line
+    # can take seconds to appear, and that wait is not the abort's latency.
+    latency = ts[0].datetime_complete.timestamp() - t_second
+    assert latency < 0.25 * baseline_wall, (latency, baseline_wall)
     assert t_exit - t_second < 0.25 * baseline_wall + 1.0, (t_exit - t_second, baseline_wall)
     assert not (tmp_path / "a.yaml").exists()  # no complete trial: nothing to export
 
