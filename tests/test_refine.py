@@ -1,6 +1,9 @@
 """tuning.search --refine: the smooth model's AD, the refinement's safeguards, and its flags."""
 
+import datetime
 import math
+import time
+from dataclasses import replace
 
 import numpy as np
 import optuna
@@ -58,6 +61,114 @@ def test_ad_of_the_cost_and_of_the_rms_row_agrees_with_central_differences():
     # the smooth cost is the trial's own cost (same quadrature, another tolerance)
     ev = obj.evaluate(params_to_gains("bsmc", tight.params_of(x)))
     assert math.isclose(float(tight.cost(y)), ev.value, rel_tol=1e-4)
+
+
+@pytest.mark.parametrize("controller", ["pd", "bsp", "bsmc-lyap", "ctc", "stsmc"])
+def test_ad_agrees_with_central_differences_for_every_other_controller(controller):
+    """The same check as for bsmc, per controller, shorter (1.5 s runs, so 0.5 s of the rms window) and with one
+    model at reltol 1e-10 for both columns: the cost and the rms row of joint 2."""
+    obj = Objective(controller, (2,), duration=1.5)
+    tight = fine = SmoothProblem(obj, IntegratorOptions(reltol=1e-10, abstol=1e-12, max_num_steps=1_000_000))
+    p = gains_to_params(controller, obj.default_gains)
+    groups = list(dict.fromkeys(k.rsplit("_", 1)[0] for k in p))  # off the defaults: 1.3 x the first gain, 0.8 x
+    x = tight.x_of({k: v * {groups[0]: 1.3, groups[1]: 0.8}.get(k.rsplit("_", 1)[0], 1.0) for k, v in p.items()})
+    model = refine_mod._Model(tight.y, tight.yj)
+    J, y = model.jacobian(x), model.values(x)
+    row = [r.name for r in tight.rows].index("s2_rms_2")
+
+    def outputs(y):
+        return np.array([float(tight.cost(y)), float(tight.constraints(y)[row])])
+
+    h = 1e-6
+    ad = np.array([(outputs(y + h * e) - outputs(y - h * e)) / (2 * h) for e in np.eye(y.size)]).T @ J
+    step = 1e-3
+    fd = np.column_stack([(outputs(np.asarray(fine.y(x + step * e)).ravel())
+                           - outputs(np.asarray(fine.y(x - step * e)).ravel())) / (2 * step)
+                          for e in np.eye(tight.n)])
+    scale = np.max(np.abs(ad), axis=1, keepdims=True)
+    ok = (np.abs(ad - fd) <= 1e-3 * np.abs(ad)) | (np.abs(ad - fd) <= 1e-3 * scale)
+    assert ok.all(), f"{controller}: AD {ad[~ok]} against FD {fd[~ok]}"
+    assert np.all(scale > 0)
+
+
+def test_ipopt_gets_what_is_left_of_the_budget_less_one_gradient(monkeypatch):
+    obj = Objective("bsmc", (2,), duration=2.0)
+    problem = SmoothProblem(obj)
+    seen = {}
+    real = refine_mod.ca.nlpsol
+
+    def nlpsol(name, plugin, nlp, opts):
+        seen.update(opts["ipopt"])
+        return real(name, plugin, nlp, opts)
+
+    monkeypatch.setattr(refine_mod.ca, "nlpsol", nlpsol)
+    monkeypatch.setattr(refine_mod, "MAX_ITER", 1)
+    x = problem.x_of(_start(obj))
+    until = time.perf_counter() + 30.0
+    refine_mod.solve(problem, x, until=until)
+    assert 0.0 < seen["max_wall_time"] < 30.0  # one gradient's cost x 1.5 and the time already spent are off it
+    refine_mod.solve(problem, x)
+    assert seen["max_wall_time"] == refine_mod.MAX_WALL  # no budget: IPOPT's own cap per start
+    with pytest.raises(refine_mod.OutOfTime):
+        refine_mod.solve(problem, x, until=time.perf_counter() + 1e-3)
+    # past its deadline the model answers NaN without running (IPOPT then ends at its current iterate)
+    late = refine_mod._Model(problem.y, problem.yj, until=time.perf_counter() - 1.0)
+    assert np.isnan(late.values(x)).all() and np.isnan(late.jacobian(x)).all()
+    assert late.timed_out and late.calls == {"y": 0, "jac": 0}
+
+
+def test_a_budget_too_short_for_one_iteration_records_nothing_and_says_so():
+    optuna.logging.set_verbosity(optuna.logging.ERROR)
+    obj = Objective("bsmc", (2,), duration=2.0)
+    obj.baseline()
+    study = optuna.create_study()
+    study.enqueue_trial(_start(obj))
+    study.optimize(lambda tr: obj(tr), n_trials=1)
+    problem = SmoothProblem(obj)
+    lines = []
+
+    def never(params, attrs):
+        raise AssertionError("no trial may be recorded without an IPOPT step")
+
+    [out] = refine(obj, study, 1, never, lines.append, starts=[study.trials[0]], problem=problem, budget=1e-3)
+    assert not out.improved and out.tried == []
+    assert "no time for an IPOPT iteration" in lines[-1] and "--refine-time" in lines[-1]
+    assert "the search's best stands" in lines[-1]
+
+
+def test_the_default_budget_is_the_search_time_and_never_past_the_timeout():
+    study = optuna.create_study()
+    t0 = datetime.datetime(2026, 1, 1)
+    for k, (secs, attrs) in enumerate([(2.0, {}), (3.0, {}), (50.0, {"source": "refine"})]):
+        study.add_trial(optuna.trial.FrozenTrial(
+            number=k, state=TrialState.COMPLETE, value=1.0 + k, datetime_start=t0,
+            datetime_complete=t0 + datetime.timedelta(seconds=secs), params={}, distributions={}, user_attrs=attrs,
+            system_attrs={}, intermediate_values={}, trial_id=k))
+    assert [refine_mod.trial_seconds(t) for t in study.trials] == [2.0, 3.0, 50.0]
+    cfg = SearchConfig(scenarios=(2,), refine=1)
+    assert search.refine_budget(cfg, study, 17.0) == 17.0  # as long as this run's trials took
+    assert search.refine_budget(replace(cfg, refine_time=5.0), study, 17.0) == 5.0
+    assert search.refine_budget(replace(cfg, timeout=30.0), study, 17.0) == 13.0  # what --timeout leaves
+    assert search.refine_budget(replace(cfg, timeout=30.0, refine_time=60.0), study, 17.0) == 13.0
+    assert search.refine_budget(cfg, study, None) == 5.0  # --trials 0: the study's search trials, not refine's
+
+
+def test_refine_with_two_workers_refines_in_the_parent_after_the_workers(tmp_path, monkeypatch):
+    monkeypatch.setattr(refine_mod, "MAX_ITER", 4)
+    lines = []
+    res = run_search(SearchConfig(scenarios=(2,), trials=8, workers=2, seed=5, refine=1, refine_time=600.0,
+                                  storage=f"journal:{tmp_path / 'j.log'}", export=str(tmp_path / "g.yaml"),
+                                  progress=False), log=lines.append)
+    trials = res.study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
+    searched = [t for t in trials if t.user_attrs.get("source") != "refine"]
+    refined = [t for t in trials if t.user_attrs.get("source") == "refine"]
+    assert len(searched) == 8  # the workers' trials, then the refinement's own
+    best = min((t for t in searched if feasible(t)), key=lambda t: t.values[0])
+    assert refined and all(t.user_attrs["refined_from"] == best.number for t in refined)
+    assert min(t.number for t in refined) > max(t.number for t in searched)
+    gf = load_gains(res.export_path)
+    assert gf.tuned["value"] <= best.values[0] and feasible(res.study.trials[gf.tuned["trial"]])
+    assert res.refine_budget == 600.0 and res.refine_wall > 0
 
 
 def _in_memory_run_trial(study, obj):
@@ -125,8 +236,9 @@ def test_a_refinement_that_cannot_help_leaves_nothing_feasible_and_says_so(monke
 def test_the_refined_export_is_never_worse_and_is_feasible(tmp_path, monkeypatch):
     monkeypatch.setattr(refine_mod, "MAX_ITER", 8)
     lines = []
-    res = run_search(SearchConfig(scenarios=(2,), trials=12, seed=3, refine=1, storage=f"journal:{tmp_path / 'j.log'}",
-                                  export=str(tmp_path / "g.yaml"), progress=False), log=lines.append)
+    res = run_search(SearchConfig(scenarios=(2,), trials=12, seed=3, refine=1, refine_time=600.0,
+                                  storage=f"journal:{tmp_path / 'j.log'}", export=str(tmp_path / "g.yaml"),
+                                  progress=False), log=lines.append)
     trials = res.study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
     searched = [t for t in trials if t.user_attrs.get("source") != "refine" and feasible(t)]
     refined = [t for t in trials if t.user_attrs.get("source") == "refine"]
@@ -148,7 +260,8 @@ def test_the_refined_export_is_never_worse_and_is_feasible(tmp_path, monkeypatch
 @pytest.mark.parametrize("extra", [["--refine", "-1"], ["--refine", "--scenario", "3"],
                                    ["--refine", "2", "--robust", "2"], ["--refine", "--multi-objective",
                                                                         "--scenario", "1", "2"],
-                                   ["--refine", "--sample-rate", "1000"]])
+                                   ["--refine", "--sample-rate", "1000"], ["--refine", "--refine-time", "0"],
+                                   ["--refine-time", "5"]])
 def test_bad_refine_input_is_exit_2_in_one_line_and_creates_nothing(tmp_path, capsys, extra):
     argv = ["--scenario", "2", "--trials", "2", "--storage", f"journal:{tmp_path / 'j.log'}",
             "--export", str(tmp_path / "out" / "g.yaml"), *extra]

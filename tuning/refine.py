@@ -17,7 +17,12 @@ The point IPOPT returns is then recorded as a normal trial of the study: enqueue
 evaluated by the search's own objective, so that the requirement check is the trial's own. If that trial is
 infeasible or not better, the best point IPOPT visited that the smooth model finds feasible, then the points at
 BACKTRACK of the step, are tried the same way (MAX_TRIALS trials at most); failing those, the search's best
-stands. docs/refine.md has the measurements.
+stands.
+
+A budget (`tuning.search --refine-time`, by default as long as the search's own trials took) bounds the whole
+refinement, building the smooth model included: IPOPT's wall clock is set to what is left of it, less one
+gradient and the candidates' trials, and past it the model answers NaN, which ends IPOPT at its current iterate.
+docs/refine.md has the measurements.
 """
 
 from __future__ import annotations
@@ -50,7 +55,11 @@ SMOOTH_SCENARIOS = (1, 2)  # 3 and 4 are sampled with a delay and saturated (4 a
 # with a 1e-9 run's AD to ~1e-6 (measured on bsmc, scenario 2), forward mode over the 1 ms grid costs ~0.7 s.
 OPTIONS = IntegratorOptions(reltol=1e-8, abstol=1e-10, max_num_steps=200_000)
 MAX_ITER = 30  # IPOPT iterations per start
-MAX_WALL = 120.0  # s, IPOPT's wall clock per start
+MAX_WALL = 120.0  # s, IPOPT's wall clock per start, whatever the budget
+# IPOPT checks its wall clock at the start of an iteration, and an iteration (a gradient and its line search) can
+# take ~1.5 gradients or more: IPOPT's own limit is the share less one gradient, and past the share the model
+# answers NaN, which ends IPOPT at its current iterate within one integrator run
+ITERATION_GRADIENTS = 1.0
 TRUST = 0.5  # the step's bound in each log gain (a factor 1.65): a local refinement, and IPOPT's filter otherwise
 # takes long steps deep into the squared-hinge forms (flat inside, steep outside) that 30 iterations do not undo
 BACKTRACK = (0.5, 0.25)  # further fractions of the IPOPT step tried when its own point fails the trial's check
@@ -66,11 +75,20 @@ EXCESS_TOL = 1e-9  # the excess quadrature over (limit^2 x 1 ms): 1e-9 is 0.003 
 CONV_TOL = 1e-6  # the band excess summed over the samples over band'^2: 1e-6 is one sample 0.1 % outside band'
 
 
-def check_refine(n: int, scenarios, multi_objective: bool, robust: int, drive: dict | None = None) -> None:
-    """Everything --refine needs, checked before anything is created; InputError names --refine."""
+class OutOfTime(RuntimeError):
+    """The refinement's budget ran out before IPOPT could take a step."""
+
+
+def check_refine(n: int, scenarios, multi_objective: bool, robust: int, drive: dict | None = None,
+                 budget: float | None = None) -> None:
+    """Everything --refine needs, checked before anything is created; InputError names the flag."""
     if n < 0:
         raise InputError(f"--refine: expected N >= 0 starting trials (0: off), got {n}")
+    if budget is not None and not (math.isfinite(budget) and budget > 0):
+        raise InputError(f"--refine-time: expected a positive number of seconds, got {budget!r}")
     if not n:
+        if budget is not None:
+            raise InputError("--refine-time: only with --refine")
         return
     if multi_objective:
         raise InputError("--refine: not with --multi-objective (the refinement minimises one value)")
@@ -92,9 +110,11 @@ class _Model(ca.Callback):
     """y(x) and its Jacobian by forward AD, one integrator pass each, cached on x: IPOPT asks for f, g, their
     gradients separately, and CasADi would otherwise run the adjoint over the 10,000 output points."""
 
-    def __init__(self, y: ca.Function, yj: ca.Function, stop=None) -> None:
+    def __init__(self, y: ca.Function, yj: ca.Function, stop=None, until: float = math.inf) -> None:
         ca.Callback.__init__(self)
         self._y, self._yj, self.stop = y, yj, stop
+        self.until = until  # time.perf_counter(): past it, NaN, and IPOPT ends at its current iterate
+        self.timed_out = False
         self.n, self.m = y.size1_in(0), y.size1_out(0)
         self._cache: dict[bytes, np.ndarray] = {}
         self._jcache: dict[bytes, np.ndarray] = {}
@@ -117,11 +137,17 @@ class _Model(ca.Callback):
     def _nan(self, shape) -> np.ndarray:
         return np.full(shape, np.nan)
 
+    def _halted(self) -> bool:
+        if time.perf_counter() > self.until:
+            self.timed_out = True
+            return True
+        return self.stop is not None and self.stop.requested
+
     def values(self, x) -> np.ndarray:
         x = np.asarray(x, float).ravel()
         key = x.tobytes()
         if key not in self._cache:
-            if self.stop is not None and self.stop.requested:
+            if self._halted():
                 return self._nan(self.m)
             self.calls["y"] += 1
             try:
@@ -134,7 +160,7 @@ class _Model(ca.Callback):
         x = np.asarray(x, float).ravel()
         key = x.tobytes()
         if key not in self._jcache:
-            if self.stop is not None and self.stop.requested:
+            if self._halted():
                 return self._nan((self.m, self.n))
             self.calls["jac"] += 1
             try:
@@ -315,10 +341,13 @@ class IpoptResult:
 
 
 def solve(problem: SmoothProblem, x_start: np.ndarray, stop=None, max_iter: int | None = None,
-          max_wall: float | None = None) -> IpoptResult:
+          max_wall: float | None = None, until: float = math.inf) -> IpoptResult:
     """IPOPT from x_start (log gains) on the smooth problem: its last iterate whatever the status, and where the
-    smooth model finds that one infeasible, the lowest-cost feasible point it visited (if cheaper than the start)."""
+    smooth model finds that one infeasible, the lowest-cost feasible point it visited (if cheaper than the start).
+    until: time.perf_counter() by which IPOPT is to be done (OutOfTime if not even one iteration fits)."""
     t0 = time.perf_counter()
+    if t0 >= until:
+        raise OutOfTime("none left when IPOPT was to start")
     model = _Model(problem.y, problem.yj, stop)
     x = ca.MX.sym("x", problem.n)
     y = model(x)
@@ -326,12 +355,21 @@ def solve(problem: SmoothProblem, x_start: np.ndarray, stop=None, max_iter: int 
     f0 = float(problem.cost(model.values(x_start)))
     if not (math.isfinite(f0) and f0 > 0):
         raise RuntimeError(f"the smooth model failed at the start (cost {f0})")
+    wall = MAX_WALL if max_wall is None else max_wall
+    if math.isfinite(until):
+        t_grad = time.perf_counter()
+        model.jacobian(x_start)  # IPOPT's first gradient (cached), and what one costs here
+        t_grad = time.perf_counter() - t_grad
+        wall = min(wall, until - time.perf_counter() - ITERATION_GRADIENTS * t_grad)
+        if wall <= 0:
+            raise OutOfTime(f"one gradient took {t_grad:.1f} s, {max(until - time.perf_counter(), 0):.1f} s left")
+        model.until = until
     g = ca.vertcat(*problem.constraints(y))
     opts = {
         "print_time": False, "error_on_fail": False,
         "ipopt": {"hessian_approximation": "limited-memory", "print_level": 0, "sb": "yes",
                   "max_iter": int(MAX_ITER if max_iter is None else max_iter),
-                  "max_wall_time": float(MAX_WALL if max_wall is None else max_wall),
+                  "max_wall_time": float(wall),
                   "tol": 1e-6, "constr_viol_tol": 1e-8, "acceptable_constr_viol_tol": 1e-6},
     }
     solver = ca.nlpsol("refine", "ipopt", {"x": x, "f": problem.cost(y) / f0, "g": g}, opts)
@@ -339,6 +377,10 @@ def solve(problem: SmoothProblem, x_start: np.ndarray, stop=None, max_iter: int 
     sol = solver(x0=x_start, lbx=lower, ubx=upper, lbg=-np.inf,
                  ubg=[r.upper for r in problem.rows])
     stats = solver.stats()
+    model.until = math.inf  # scoring the points below may take one more run
+    status = str(stats.get("return_status", "?"))
+    if model.timed_out:
+        status = f"stopped at its time budget ({status})"
     x_last = np.clip(np.asarray(sol["x"], float).ravel(), lower, upper)
     model.values(x_last)
     ub = np.array([r.upper for r in problem.rows])
@@ -364,7 +406,7 @@ def solve(problem: SmoothProblem, x_start: np.ndarray, stop=None, max_iter: int 
         if visited:
             x_visited = np.array(min(visited, key=lambda v: v[:2])[2])
     worst = int(np.nanargmax(gv)) if gv.size and np.isfinite(gv).any() else None
-    return IpoptResult(x_last, str(stats.get("return_status", "?")), int(stats.get("iter_count", -1)),
+    return IpoptResult(x_last, status, int(stats.get("iter_count", -1)),
                        cost, float(gv[worst]) if worst is not None else math.nan,
                        "" if worst is None else problem.rows[worst].name, dict(model.calls),
                        time.perf_counter() - t0, x_visited)
@@ -427,21 +469,38 @@ def _why(t: optuna.trial.FrozenTrial | None, start: optuna.trial.FrozenTrial) ->
     return f"trial {t.number} {sum(t.values):.5g} not better"
 
 
+def trial_seconds(t: optuna.trial.FrozenTrial) -> float:
+    """How long the trial's own evaluation took (s): what each candidate the refinement records costs."""
+    if t.datetime_start is None or t.datetime_complete is None:
+        return 0.0
+    return max((t.datetime_complete - t.datetime_start).total_seconds(), 0.0)
+
+
 def refine_from(problem: SmoothProblem, start: optuna.trial.FrozenTrial, run_trial: RunTrial,
                 log: Callable[[str], None] = print, stop=None, note: str = "",
-                stands: str = "the search's best stands") -> Outcome:
+                stands: str = "the search's best stands", until: float = math.inf) -> Outcome:
     """Refine one trial: IPOPT on the smooth problem, then the trial's own evaluation of its point (and of the
-    further candidates when that one fails: the best smooth-feasible point visited, BACKTRACK fractions)."""
+    further candidates when that one fails: the best smooth-feasible point visited, BACKTRACK fractions).
+    until: time.perf_counter() by which this start is to be done; IPOPT stops early enough for the trials of
+    its candidates (each about as long as the start's own trial)."""
     t0 = time.perf_counter()
     v0, ok0 = float(sum(start.values)), feasible(start)
     out = Outcome(start.number, v0, ok0)
+    within = "" if not math.isfinite(until) else f" within {max(until - t0, 0.0):.1f} s"
     log(f"refine from trial {start.number} ({v0:.5g}{'' if ok0 else ', infeasible'}): IPOPT on {problem.n} log "
-        f"gains, {len(problem.rows)} smooth constraints, at most {MAX_ITER} iterations{note}")
+        f"gains, {len(problem.rows)} smooth constraints, at most {MAX_ITER} iterations{within}{note}")
     x_start = problem.x_of(start.params)
+    reserve = MAX_TRIALS * trial_seconds(start)  # the candidates' trials after IPOPT
     try:
         # derivative integrators are JIT-compiled on first use and write jit_tmp.c into the cwd: not the caller's
         with scratch_cwd("delta-refine-"):
-            res = solve(problem, x_start, stop)
+            res = solve(problem, x_start, stop, until=until - reserve)
+    except OutOfTime as exc:
+        out.wall = time.perf_counter() - t0
+        out.message = (f"refine from trial {start.number}: no time for an IPOPT iteration in its budget ({exc}; "
+                       f"--refine-time); {stands}")
+        log(out.message)
+        return out
     except RuntimeError as exc:
         out.wall = time.perf_counter() - t0
         out.message = (f"refine from trial {start.number}: IPOPT failed ({str(exc).strip().splitlines()[-1]}); "
@@ -468,9 +527,12 @@ def refine_from(problem: SmoothProblem, start: optuna.trial.FrozenTrial, run_tri
     if res.visited is not None:
         candidates.append(("the best smooth-feasible point IPOPT visited", "visited", res.visited))
     candidates += [(f"{frac:g} of the step", frac, x_start + frac * step) for frac in BACKTRACK]
-    for what, frac, x in candidates[:MAX_TRIALS]:
+    for k, (what, frac, x) in enumerate(candidates[:MAX_TRIALS]):
         if stop is not None and stop.requested:
             reasons.append("interrupted")
+            break
+        if k and time.perf_counter() + trial_seconds(start) > until:  # IPOPT's own point is always tried
+            reasons.append("out of time for further candidates")
             break
         attrs = {"refined_from": int(start.number), "source": "refine", "refine_step": frac, "refine_id": tag}
         t = run_trial(problem.params_of(x), attrs)
@@ -496,25 +558,30 @@ def refine_from(problem: SmoothProblem, start: optuna.trial.FrozenTrial, run_tri
 
 def refine(obj: Objective, study: optuna.Study, n: int, run_trial: RunTrial, log: Callable[[str], None] = print,
            stop=None, starts: list[optuna.trial.FrozenTrial] | None = None,
-           problem: SmoothProblem | None = None) -> list[Outcome]:
+           problem: SmoothProblem | None = None, budget: float | None = None) -> list[Outcome]:
     """Refine the best n feasible trials of the study (or `starts`); run_trial(params, user_attrs) enqueues the
-    params and runs the search's own objective on them, returning the finished trial."""
+    params and runs the search's own objective on them, returning the finished trial.
+    budget: the refinement's wall time in s, building the smooth model included (None: no limit but MAX_WALL
+    per start); what is left after the build is shared equally by the starts still to come."""
+    t_begin = time.perf_counter()
+    deadline = math.inf if budget is None else t_begin + budget
     starts = starting_trials(study, n) if starts is None else starts
     if not starts:
         log("refine: no feasible trial to start from; the search's result stands")
         return []
     note = ""
     if problem is None:
-        t0 = time.perf_counter()
         with scratch_cwd("delta-refine-"):
             problem = SmoothProblem(obj)
-        note = f" (smooth model built in {time.perf_counter() - t0:.1f} s)"
+        note = f" (smooth model built in {time.perf_counter() - t_begin:.1f} s"
+        note += ")" if budget is None else f" of the budget of {budget:.1f} s)"
     outcomes = []
     for i, t in enumerate(starts):
         if stop is not None and stop.requested:
             break
         stands = "the search's best stands" if i == 0 else f"trial {t.number} stands"
-        outcomes.append(refine_from(problem, t, run_trial, log, stop, note if i == 0 else "", stands))
+        until = time.perf_counter() + (deadline - time.perf_counter()) / (len(starts) - i)
+        outcomes.append(refine_from(problem, t, run_trial, log, stop, note if i == 0 else "", stands, until))
     return outcomes
 
 
@@ -541,12 +608,13 @@ def trial_runner(study: optuna.Study, storage, spec, stop, on_done: Callable[[],
     return run_trial
 
 
-def refine_search(study: optuna.Study, storage, spec, stop, n: int, log: Callable[[str], None] = print
-                  ) -> list[Outcome]:
-    """What `tuning.search --refine N` runs after the search loop and before the export. A failure of the
-    refinement itself (building the smooth model, IPOPT) is reported and leaves the search's result to export."""
+def refine_search(study: optuna.Study, storage, spec, stop, n: int, log: Callable[[str], None] = print,
+                  budget: float | None = None) -> list[Outcome]:
+    """What `tuning.search --refine N` runs after the search loop and before the export, within `budget` s. A
+    failure of the refinement itself (building the smooth model, IPOPT) is reported and leaves the search's
+    result to export."""
     try:
-        return refine(spec.objective, study, n, trial_runner(study, storage, spec, stop), log, stop)
+        return refine(spec.objective, study, n, trial_runner(study, storage, spec, stop), log, stop, budget=budget)
     except (RuntimeError, ArithmeticError) as exc:  # SimulationError is a RuntimeError too
         log(f"refine failed ({str(exc).strip().splitlines()[-1] if str(exc).strip() else type(exc).__name__}); "
             "the search's best stands")

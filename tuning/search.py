@@ -36,7 +36,7 @@ from model.errors import InputError
 from .cli import ArgumentParser, add_run_options, drive_overrides, parse_scenario, run_cli
 from .objective import COSTS, Objective
 from .paths import check_output_file
-from .refine import check_refine, refine_search  # --refine
+from .refine import check_refine, refine_search, trial_seconds  # --refine
 from .requirements import EXAMPLE, Requirement, load_requirements, parse_requirement
 from .space import SPACES, gains_to_params, params_to_gains
 from .storage import DEFAULT_STORAGE, check_storage, client_commands, open_storage, storage_path, study_names
@@ -94,6 +94,7 @@ class SearchConfig:
     drive: dict = field(default_factory=dict)
     progress: bool = True  # a progress bar on stderr
     refine: int = 0  # --refine: IPOPT from the best N feasible trials after the search (0: off; tuning/refine.py)
+    refine_time: float | None = None  # s, the refinement's budget (None: as long as the search's trials took)
 
     def validate(self) -> None:
         """Everything that can be checked before anything is created; ValueError names the flag."""
@@ -113,7 +114,8 @@ class SearchConfig:
                              f"(use one of {', '.join(MULTI_OBJECTIVE)})")
         if self.multi_objective and len(set(self.scenarios)) < 2:
             raise InputError("--multi-objective: needs two or more scenarios, one objective each")
-        check_refine(self.refine, self.scenarios, self.multi_objective, self.robust, self.drive)  # --refine
+        check_refine(self.refine, self.scenarios, self.multi_objective, self.robust, self.drive,  # --refine
+                     self.refine_time)
         check_storage(self.storage)
 
     @property
@@ -151,6 +153,8 @@ class SearchResult:
     wall: float  # s, the trials of this run
     n_run: int  # trials this run asked for
     config: SearchConfig | None = None
+    refine_wall: float = 0.0  # s, --refine after the trials (building its model included)
+    refine_budget: float | None = None  # s, what --refine was given
 
     @property
     def feasible(self) -> bool:
@@ -243,7 +247,9 @@ def run_search(cfg: SearchConfig, log: Callable[[str], None] = print, restore_si
             bar.update(n)
 
         t0 = time.perf_counter()
-        deadline = time.time() + cfg.timeout if cfg.timeout else float("inf")
+        # --timeout bounds the whole command's trials: with --refine the search gets the first half of it
+        search_timeout = cfg.timeout / 2 if cfg.timeout and cfg.refine else cfg.timeout
+        deadline = time.time() + search_timeout if search_timeout else float("inf")
         used = [0]
 
         def claim() -> bool:
@@ -254,7 +260,7 @@ def run_search(cfg: SearchConfig, log: Callable[[str], None] = print, restore_si
 
         interrupted = False
         if n_run and cfg.workers > 1:
-            interrupted = run_parallel(spec, n_run, cfg.workers, cfg.timeout, stop, progress)
+            interrupted = run_parallel(spec, n_run, cfg.workers, search_timeout, stop, progress)
             reap_stale(study, storage, spec.grace, run_id=spec.run_id)  # the workers are gone
             missing = n_run - trials_of_run(study, spec.run_id)
             if missing > 0 and not interrupted and time.time() < deadline:
@@ -267,8 +273,12 @@ def run_search(cfg: SearchConfig, log: Callable[[str], None] = print, restore_si
         wall = time.perf_counter() - t0
         interrupted = interrupted or stop.requested
         # --refine: after the search, before the best is chosen, so that the export picks a better refined trial
+        refine_wall, budget = 0.0, None
         if cfg.refine and not interrupted and not stop.aborted:
-            refine_search(study, storage, spec, stop, cfg.refine, log)
+            budget = refine_budget(cfg, study, wall if n_run else None)
+            t_refine = time.perf_counter()
+            refine_search(study, storage, spec, stop, cfg.refine, log, budget)
+            refine_wall = time.perf_counter() - t_refine
             interrupted = interrupted or stop.requested
         # --refine end
 
@@ -295,7 +305,23 @@ def run_search(cfg: SearchConfig, log: Callable[[str], None] = print, restore_si
             export(path, study, chosen, obj, cfg.storage,
                    requirements=plain(rows, f"trial {chosen.number}") if rows else tuner_rows(obj, chosen),
                    feasible=meets)
-        return SearchResult(study, obj, best, closest, path, rows, interrupted, stop.aborted, wall, n_run, cfg)
+        return SearchResult(study, obj, best, closest, path, rows, interrupted, stop.aborted, wall, n_run, cfg,
+                            refine_wall, budget)
+
+
+def refine_budget(cfg: SearchConfig, study: optuna.Study, search_wall: float | None) -> float:
+    """--refine's wall time in s: --refine-time, else as long as the search's trials took in this run (with
+    --trials 0, the summed durations of the study's own trials), and never past --timeout."""
+    if cfg.refine_time is not None:
+        budget = cfg.refine_time
+    elif search_wall is not None:
+        budget = search_wall
+    else:
+        budget = sum(trial_seconds(t) for t in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
+                     if t.user_attrs.get("source") != "refine")
+    if cfg.timeout:
+        budget = min(budget, cfg.timeout - (search_wall or 0.0))
+    return max(budget, 0.0)
 
 
 def infeasible_path(path: Path) -> Path:
@@ -342,7 +368,8 @@ def build_parser() -> ArgumentParser:
     n.add_argument("--total", type=int, default=None, metavar="N",
                    help="run until the study holds N trials in total (finishes an interrupted job)")
     ap.add_argument("--timeout", type=float, default=None, metavar="S",
-                    help="stop the search's trials after this many seconds (a --refine after them is not counted)")
+                    help="stop after this many seconds: the search's trials, and a --refine after them (the "
+                         "search then gets the first half)")
     ap.add_argument("--sampler", choices=SAMPLERS, default=None,
                     help="Optuna sampler (default tpe; nsga2 with --multi-objective)")
     ap.add_argument("--cost", choices=COSTS, default="ise", help="tracking cost on e1")
@@ -376,6 +403,9 @@ def build_parser() -> ArgumentParser:
                     help="after the search, refine the best N feasible trials with IPOPT on smooth forms of the cost "
                          "and requirements, each refined point a trial of the study (N = 1 without a number; "
                          "0: off; scenarios 1 and 2 only; docs/refine.md)")
+    ap.add_argument("--refine-time", type=float, default=None, metavar="S",
+                    help="wall-time budget of --refine in seconds, building its model included (default: as long "
+                         "as the search's trials took in this run; with --trials 0, the study's trials' durations)")
     add_requirement_options(ap)
     add_run_options(ap)
     return ap
@@ -390,6 +420,7 @@ def config_from_args(a) -> SearchConfig:
         robust_cvar=a.robust_cvar, workers=a.workers, heartbeat=a.heartbeat, grace=a.grace,
         formulation=a.formulation, trajectory=a.trajectory, start=a.start, disturbance=a.disturbance, seed=a.seed,
         disturbance_scale=a.disturbance_scale, drive=drive_overrides(a), refine=a.refine,
+        refine_time=a.refine_time,
     )
 
 
@@ -402,7 +433,9 @@ def report(res: SearchResult) -> None:
         print("stopped on request after the running trial", file=sys.stderr)
     c = counts(study)
     print(f"trials: {c['complete']} complete, {c['fail']} failed, {c['pruned']} pruned "
-          f"({len(study.trials)} in the study; this run {res.wall:.1f} s)")
+          f"({len(study.trials)} in the study; this run {res.wall:.1f} s"
+          + (f", --refine {res.refine_wall:.1f} s of {res.refine_budget:.1f} s" if res.refine_budget is not None
+             else "") + ")")
     if res.exported is None:
         print("no complete trial yet: nothing exported")
         return
