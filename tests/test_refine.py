@@ -2,7 +2,6 @@
 
 import datetime
 import math
-import time
 from dataclasses import replace
 
 import numpy as np
@@ -33,31 +32,36 @@ def _start(obj: Objective) -> dict:
     return {k: v * (1.3 if k.startswith("c1") else 0.8 if k.startswith("mu") else 1.0) for k, v in p.items()}
 
 
-def test_ad_of_the_cost_and_of_the_rms_row_agrees_with_central_differences():
-    obj = Objective("bsmc", (2,), duration=3.0)
-    tight = SmoothProblem(obj, IntegratorOptions(reltol=1e-9, abstol=1e-11, max_num_steps=1_000_000))
-    fine = SmoothProblem(obj, IntegratorOptions(reltol=1e-11, abstol=1e-13, max_num_steps=1_000_000))
-    x = tight.x_of(_start(obj))
-    model = refine_mod._Model(tight.y, tight.yj)  # what IPOPT calls: the cached forward-mode Jacobian
-    J = model.jacobian(x)
-    y = model.values(x)
-    rms_row = [r.name for r in tight.rows].index("s2_rms_2")
+def _ad_against_fd(tight: SmoothProblem, fine: SmoothProblem, x: np.ndarray, row: str):
+    """d/dx of the cost and of one requirement row: by AD (what IPOPT calls: the cached forward-mode Jacobian,
+    with the chain rule through y, since the rows are closed-form in y) from `tight`, and by central
+    differences from `fine`. Asserts agreement to 1e-3 relative, or 1e-3 x the largest entry of its row."""
+    model = refine_mod._Model(tight.y, tight.yj)
+    J, y = model.jacobian(x), model.values(x)
+    k = [r.name for r in tight.rows].index(row)
 
     def outputs(y):
-        return np.array([float(tight.cost(y)), float(tight.constraints(y)[rms_row])])
+        return np.array([float(tight.cost(y)), float(tight.constraints(y)[k])])
 
-    # d/dx of the two outputs by the chain rule through y (the rows are closed-form in y)
     h = 1e-6
-    dy = np.array([(outputs(y + h * e) - outputs(y - h * e)) / (2 * h) for e in np.eye(y.size)]).T  # (2, m)
-    ad = dy @ J
+    ad = np.array([(outputs(y + h * e) - outputs(y - h * e)) / (2 * h) for e in np.eye(y.size)]).T @ J  # (2, n)
     step = 1e-3
     fd = np.column_stack([(outputs(np.asarray(fine.y(x + step * e)).ravel())
                            - outputs(np.asarray(fine.y(x - step * e)).ravel())) / (2 * step)
                           for e in np.eye(tight.n)])
     scale = np.max(np.abs(ad), axis=1, keepdims=True)
     ok = (np.abs(ad - fd) <= 1e-3 * np.abs(ad)) | (np.abs(ad - fd) <= 1e-3 * scale)
-    assert ok.all(), f"AD {ad[~ok]} against FD {fd[~ok]}"
+    assert ok.all(), f"{tight.obj.controller}: AD {ad[~ok]} against FD {fd[~ok]}"
     assert np.all(scale > 0)
+    return y
+
+
+def test_ad_of_the_cost_and_of_the_rms_row_agrees_with_central_differences():
+    obj = Objective("bsmc", (2,), duration=3.0)
+    tight = SmoothProblem(obj, IntegratorOptions(reltol=1e-9, abstol=1e-11, max_num_steps=1_000_000))
+    fine = SmoothProblem(obj, IntegratorOptions(reltol=1e-11, abstol=1e-13, max_num_steps=1_000_000))
+    x = tight.x_of(_start(obj))
+    y = _ad_against_fd(tight, fine, x, "s2_rms_2")
     # the smooth cost is the trial's own cost (same quadrature, another tolerance)
     ev = obj.evaluate(params_to_gains("bsmc", tight.params_of(x)))
     assert math.isclose(float(tight.cost(y)), ev.value, rel_tol=1e-4)
@@ -68,27 +72,21 @@ def test_ad_agrees_with_central_differences_for_every_other_controller(controlle
     """The same check as for bsmc, per controller, shorter (1.5 s runs, so 0.5 s of the rms window) and with one
     model at reltol 1e-10 for both columns: the cost and the rms row of joint 2."""
     obj = Objective(controller, (2,), duration=1.5)
-    tight = fine = SmoothProblem(obj, IntegratorOptions(reltol=1e-10, abstol=1e-12, max_num_steps=1_000_000))
+    problem = SmoothProblem(obj, IntegratorOptions(reltol=1e-10, abstol=1e-12, max_num_steps=1_000_000))
     p = gains_to_params(controller, obj.default_gains)
     groups = list(dict.fromkeys(k.rsplit("_", 1)[0] for k in p))  # off the defaults: 1.3 x the first gain, 0.8 x
-    x = tight.x_of({k: v * {groups[0]: 1.3, groups[1]: 0.8}.get(k.rsplit("_", 1)[0], 1.0) for k, v in p.items()})
-    model = refine_mod._Model(tight.y, tight.yj)
-    J, y = model.jacobian(x), model.values(x)
-    row = [r.name for r in tight.rows].index("s2_rms_2")
+    x = problem.x_of({k: v * {groups[0]: 1.3, groups[1]: 0.8}.get(k.rsplit("_", 1)[0], 1.0) for k, v in p.items()})
+    _ad_against_fd(problem, problem, x, "s2_rms_2")
 
-    def outputs(y):
-        return np.array([float(tight.cost(y)), float(tight.constraints(y)[row])])
 
-    h = 1e-6
-    ad = np.array([(outputs(y + h * e) - outputs(y - h * e)) / (2 * h) for e in np.eye(y.size)]).T @ J
-    step = 1e-3
-    fd = np.column_stack([(outputs(np.asarray(fine.y(x + step * e)).ravel())
-                           - outputs(np.asarray(fine.y(x - step * e)).ravel())) / (2 * step)
-                          for e in np.eye(tight.n)])
-    scale = np.max(np.abs(ad), axis=1, keepdims=True)
-    ok = (np.abs(ad - fd) <= 1e-3 * np.abs(ad)) | (np.abs(ad - fd) <= 1e-3 * scale)
-    assert ok.all(), f"{controller}: AD {ad[~ok]} against FD {fd[~ok]}"
-    assert np.all(scale > 0)
+class _Clock:
+    """A perf_counter that stands still: the budget arithmetic without the machine's speed in it."""
+
+    def __init__(self, now: float = 1000.0) -> None:
+        self.now = now
+
+    def perf_counter(self) -> float:
+        return self.now
 
 
 def test_ipopt_gets_what_is_left_of_the_budget_less_one_gradient(monkeypatch):
@@ -103,18 +101,51 @@ def test_ipopt_gets_what_is_left_of_the_budget_less_one_gradient(monkeypatch):
 
     monkeypatch.setattr(refine_mod.ca, "nlpsol", nlpsol)
     monkeypatch.setattr(refine_mod, "MAX_ITER", 1)
+    clock = _Clock()
+    monkeypatch.setattr(refine_mod, "time", clock)
+    monkeypatch.setattr(refine_mod._Model, "gradient_seconds", lambda self: 2.5)
     x = problem.x_of(_start(obj))
-    until = time.perf_counter() + 30.0
-    refine_mod.solve(problem, x, until=until)
-    assert 0.0 < seen["max_wall_time"] < 30.0  # one gradient's cost x 1.5 and the time already spent are off it
+    refine_mod.solve(problem, x, until=clock.now + 30.0)
+    assert seen["max_wall_time"] == 30.0 - 2.5  # what is left, less one gradient
     refine_mod.solve(problem, x)
     assert seen["max_wall_time"] == refine_mod.MAX_WALL  # no budget: IPOPT's own cap per start
-    with pytest.raises(refine_mod.OutOfTime):
-        refine_mod.solve(problem, x, until=time.perf_counter() + 1e-3)
-    # past its deadline the model answers NaN without running (IPOPT then ends at its current iterate)
-    late = refine_mod._Model(problem.y, problem.yj, until=time.perf_counter() - 1.0)
-    assert np.isnan(late.values(x)).all() and np.isnan(late.jacobian(x)).all()
-    assert late.timed_out and late.calls == {"y": 0, "jac": 0}
+    with pytest.raises(refine_mod.OutOfTime, match="a gradient takes about 2.5 s"):
+        refine_mod.solve(problem, x, until=clock.now + 2.0)  # less than one gradient left
+    # the model refuses a run that would end past its deadline, without running it (NaN: IPOPT cuts the step)
+    late = refine_mod._Model(problem.y, problem.yj, until=clock.now + 1.0)
+    assert np.isnan(late.jacobian(x)).all() and late.timed_out and late.calls == {"y": 0, "jac": 0}
+    late.t_y = 2.0
+    assert np.isnan(late.values(x)).all() and late.calls == {"y": 0, "jac": 0}
+    assert np.isfinite(refine_mod._Model(problem.y, problem.yj, until=clock.now + 1.0).values(x)).all()
+
+
+def test_n_starts_share_what_is_left_of_the_budget(monkeypatch):
+    clock = _Clock()
+    monkeypatch.setattr(refine_mod, "time", clock)
+    untils = []
+
+    def refine_from(problem, start, run_trial, log, stop, note, stands, until, limit):
+        untils.append(until)
+        return refine_mod.Outcome(start.number, 1.0, True)
+
+    monkeypatch.setattr(refine_mod, "refine_from", refine_from)
+    starts = [optuna.trial.create_trial(value=1.0), optuna.trial.create_trial(value=2.0)]
+    out = refine(None, None, 2, None, lambda s: None, starts=starts, problem=object(), budget=20.0)
+    assert len(out) == 2 and untils == [clock.now + 10.0, clock.now + 20.0]
+
+
+def test_a_budget_below_the_minimum_builds_nothing_and_names_the_flag(monkeypatch):
+    def no_build(obj):
+        raise AssertionError("nothing may be built below MIN_BUDGET")
+
+    monkeypatch.setattr(refine_mod, "SmoothProblem", no_build)
+    starts = [optuna.trial.create_trial(value=1.0)]
+    for limit in ("--refine-time", "--timeout"):
+        lines = []
+        out = refine(None, None, 1, None, lines.append, starts=starts, budget=refine_mod.MIN_BUDGET - 0.1,
+                     limit=limit)
+        assert out == [] and len(lines) == 1
+        assert "below the 10 s" in lines[0] and limit in lines[0] and "the search's best stands" in lines[0]
 
 
 def test_a_budget_too_short_for_one_iteration_records_nothing_and_says_so():
@@ -146,11 +177,16 @@ def test_the_default_budget_is_the_search_time_and_never_past_the_timeout():
             system_attrs={}, intermediate_values={}, trial_id=k))
     assert [refine_mod.trial_seconds(t) for t in study.trials] == [2.0, 3.0, 50.0]
     cfg = SearchConfig(scenarios=(2,), refine=1)
-    assert search.refine_budget(cfg, study, 17.0) == 17.0  # as long as this run's trials took
-    assert search.refine_budget(replace(cfg, refine_time=5.0), study, 17.0) == 5.0
-    assert search.refine_budget(replace(cfg, timeout=30.0), study, 17.0) == 13.0  # what --timeout leaves
-    assert search.refine_budget(replace(cfg, timeout=30.0, refine_time=60.0), study, 17.0) == 13.0
-    assert search.refine_budget(cfg, study, None) == 5.0  # --trials 0: the study's search trials, not refine's
+    assert search.refine_budget(cfg, study, 17.0) == (17.0, "--refine-time")  # as long as this run's trials took
+    assert search.refine_budget(replace(cfg, refine_time=5.0), study, 17.0) == (5.0, "--refine-time")
+    assert search.refine_budget(replace(cfg, timeout=30.0), study, 17.0) == (13.0, "--timeout")  # what it leaves
+    assert search.refine_budget(replace(cfg, timeout=30.0, refine_time=6.0), study, 17.0) == (6.0, "--refine-time")
+    assert search.refine_budget(cfg, study, None) == (5.0, "--refine-time")  # --trials 0: the search's trials only
+    # the search's share of --timeout: all of it without --refine, else what --refine-time leaves (half by default)
+    assert search.search_time_limit(replace(cfg, refine=0, timeout=600.0)) == 600.0
+    assert search.search_time_limit(replace(cfg, timeout=600.0)) == 300.0
+    assert search.search_time_limit(replace(cfg, timeout=600.0, refine_time=10.0)) == 590.0
+    assert search.search_time_limit(cfg) is None
 
 
 def test_refine_with_two_workers_refines_in_the_parent_after_the_workers(tmp_path, monkeypatch):
@@ -261,7 +297,7 @@ def test_the_refined_export_is_never_worse_and_is_feasible(tmp_path, monkeypatch
                                    ["--refine", "2", "--robust", "2"], ["--refine", "--multi-objective",
                                                                         "--scenario", "1", "2"],
                                    ["--refine", "--sample-rate", "1000"], ["--refine", "--refine-time", "0"],
-                                   ["--refine-time", "5"]])
+                                   ["--refine-time", "5"], ["--refine", "--timeout", "10", "--refine-time", "10"]])
 def test_bad_refine_input_is_exit_2_in_one_line_and_creates_nothing(tmp_path, capsys, extra):
     argv = ["--scenario", "2", "--trials", "2", "--storage", f"journal:{tmp_path / 'j.log'}",
             "--export", str(tmp_path / "out" / "g.yaml"), *extra]

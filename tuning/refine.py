@@ -20,8 +20,9 @@ BACKTRACK of the step, are tried the same way (MAX_TRIALS trials at most); faili
 stands.
 
 A budget (`tuning.search --refine-time`, by default as long as the search's own trials took) bounds the whole
-refinement, building the smooth model included: IPOPT's wall clock is set to what is left of it, less one
-gradient and the candidates' trials, and past it the model answers NaN, which ends IPOPT at its current iterate.
+refinement, building the smooth model included (below MIN_BUDGET nothing is built): IPOPT's wall clock is set to
+what is left of it, less one gradient and the candidates' trials, and the model refuses a run that would end past
+it (NaN: IPOPT cuts that step, and its own clock then stops it).
 docs/refine.md has the measurements.
 """
 
@@ -52,14 +53,19 @@ from .study import feasible
 
 SMOOTH_SCENARIOS = (1, 2)  # 3 and 4 are sampled with a delay and saturated (4 also quantised, noisy): no gradient
 # The gradient runs: tighter than the trials' 1e-6, so that IPOPT's line search sees a smooth cost; the AD agrees
-# with a 1e-9 run's AD to ~1e-6 (measured on bsmc, scenario 2), forward mode over the 1 ms grid costs ~0.7 s.
+# with a 1e-9 run's AD to ~1e-6 (measured on bsmc, scenario 2); forward mode over the 1 ms grid costs 1.0-1.5 s
+# (20-30 value runs), and no less at a looser tolerance (measured).
 OPTIONS = IntegratorOptions(reltol=1e-8, abstol=1e-10, max_num_steps=200_000)
 MAX_ITER = 30  # IPOPT iterations per start
 MAX_WALL = 120.0  # s, IPOPT's wall clock per start, whatever the budget
-# IPOPT checks its wall clock at the start of an iteration, and an iteration (a gradient and its line search) can
-# take ~1.5 gradients or more: IPOPT's own limit is the share less one gradient, and past the share the model
-# answers NaN, which ends IPOPT at its current iterate within one integrator run
+# IPOPT checks its wall clock only at the start of an iteration: its limit is the start's share less one gradient,
+# and within the iteration in flight the model refuses a run that would end past the share (NaN: IPOPT cuts the
+# step, then its own clock stops it)
 ITERATION_GRADIENTS = 1.0
+GRADIENT_VALUES = 2.0  # a gradient's cost in value runs per direction, until one is measured (20-30 for 12, measured)
+# Below this budget the refinement is not even built: the smooth model takes 4-6 s to build and a gradient 1-1.5 s
+# on this project's 2-core machine, so a shorter budget leaves no IPOPT iteration
+MIN_BUDGET = 10.0  # s
 TRUST = 0.5  # the step's bound in each log gain (a factor 1.65): a local refinement, and IPOPT's filter otherwise
 # takes long steps deep into the squared-hinge forms (flat inside, steep outside) that 30 iterations do not undo
 BACKTRACK = (0.5, 0.25)  # further fractions of the IPOPT step tried when its own point fails the trial's check
@@ -113,8 +119,10 @@ class _Model(ca.Callback):
     def __init__(self, y: ca.Function, yj: ca.Function, stop=None, until: float = math.inf) -> None:
         ca.Callback.__init__(self)
         self._y, self._yj, self.stop = y, yj, stop
-        self.until = until  # time.perf_counter(): past it, NaN, and IPOPT ends at its current iterate
+        self.until = until  # time.perf_counter(): no run that would end past it (NaN instead)
         self.timed_out = False
+        self.t_y: float | None = None  # s, the last value run
+        self.t_jac: float | None = None  # s, the last gradient run
         self.n, self.m = y.size1_in(0), y.size1_out(0)
         self._cache: dict[bytes, np.ndarray] = {}
         self._jcache: dict[bytes, np.ndarray] = {}
@@ -137,8 +145,14 @@ class _Model(ca.Callback):
     def _nan(self, shape) -> np.ndarray:
         return np.full(shape, np.nan)
 
-    def _halted(self) -> bool:
-        if time.perf_counter() > self.until:
+    def gradient_seconds(self) -> float:
+        """What a gradient run takes: the last one measured, else GRADIENT_VALUES x n value runs."""
+        if self.t_jac is not None:
+            return self.t_jac
+        return GRADIENT_VALUES * self.n * (self.t_y or 0.0)
+
+    def _halted(self, need: float) -> bool:
+        if time.perf_counter() + need > self.until:
             self.timed_out = True
             return True
         return self.stop is not None and self.stop.requested
@@ -147,28 +161,32 @@ class _Model(ca.Callback):
         x = np.asarray(x, float).ravel()
         key = x.tobytes()
         if key not in self._cache:
-            if self._halted():
+            if self._halted(self.t_y or 0.0):
                 return self._nan(self.m)
             self.calls["y"] += 1
+            t0 = time.perf_counter()
             try:
                 self._cache[key] = np.asarray(self._y(x), float).ravel()
             except RuntimeError:  # the integrator failed there: IPOPT cuts the step
                 self._cache[key] = self._nan(self.m)
+            self.t_y = time.perf_counter() - t0
         return self._cache[key]
 
     def jacobian(self, x) -> np.ndarray:
         x = np.asarray(x, float).ravel()
         key = x.tobytes()
         if key not in self._jcache:
-            if self._halted():
+            if self._halted(self.gradient_seconds()):
                 return self._nan((self.m, self.n))
             self.calls["jac"] += 1
+            t0 = time.perf_counter()
             try:
                 y, J = self._yj(x)
                 self._cache[key] = np.asarray(y, float).ravel()
                 self._jcache[key] = np.asarray(J, float)
             except RuntimeError:
                 self._jcache[key] = self._nan((self.m, self.n))
+            self.t_jac = time.perf_counter() - t0
         return self._jcache[key]
 
     def eval(self, arg):
@@ -357,16 +375,16 @@ def solve(problem: SmoothProblem, x_start: np.ndarray, stop=None, max_iter: int 
         raise RuntimeError(f"the smooth model failed at the start (cost {f0})")
     wall = MAX_WALL if max_wall is None else max_wall
     if math.isfinite(until):
-        t_grad = time.perf_counter()
-        model.jacobian(x_start)  # IPOPT's first gradient (cached), and what one costs here
-        t_grad = time.perf_counter() - t_grad
+        t_grad = model.gradient_seconds()  # from the value run just made: no gradient spent on the check
         wall = min(wall, until - time.perf_counter() - ITERATION_GRADIENTS * t_grad)
         if wall <= 0:
-            raise OutOfTime(f"one gradient took {t_grad:.1f} s, {max(until - time.perf_counter(), 0):.1f} s left")
+            raise OutOfTime(f"a gradient takes about {t_grad:.1f} s, {max(until - time.perf_counter(), 0):.1f} s "
+                            "left")
         model.until = until
     g = ca.vertcat(*problem.constraints(y))
     opts = {
         "print_time": False, "error_on_fail": False,
+        "show_eval_warnings": False,  # the NaN of a refused or failed run is IPOPT's cue to cut the step
         "ipopt": {"hessian_approximation": "limited-memory", "print_level": 0, "sb": "yes",
                   "max_iter": int(MAX_ITER if max_iter is None else max_iter),
                   "max_wall_time": float(wall),
@@ -478,7 +496,8 @@ def trial_seconds(t: optuna.trial.FrozenTrial) -> float:
 
 def refine_from(problem: SmoothProblem, start: optuna.trial.FrozenTrial, run_trial: RunTrial,
                 log: Callable[[str], None] = print, stop=None, note: str = "",
-                stands: str = "the search's best stands", until: float = math.inf) -> Outcome:
+                stands: str = "the search's best stands", until: float = math.inf,
+                limit: str = "--refine-time") -> Outcome:
     """Refine one trial: IPOPT on the smooth problem, then the trial's own evaluation of its point (and of the
     further candidates when that one fails: the best smooth-feasible point visited, BACKTRACK fractions).
     until: time.perf_counter() by which this start is to be done; IPOPT stops early enough for the trials of
@@ -495,16 +514,11 @@ def refine_from(problem: SmoothProblem, start: optuna.trial.FrozenTrial, run_tri
         # derivative integrators are JIT-compiled on first use and write jit_tmp.c into the cwd: not the caller's
         with scratch_cwd("delta-refine-"):
             res = solve(problem, x_start, stop, until=until - reserve)
-    except OutOfTime as exc:
+    except RuntimeError as exc:  # OutOfTime too
         out.wall = time.perf_counter() - t0
-        out.message = (f"refine from trial {start.number}: no time for an IPOPT iteration in its budget ({exc}; "
-                       f"--refine-time); {stands}")
-        log(out.message)
-        return out
-    except RuntimeError as exc:
-        out.wall = time.perf_counter() - t0
-        out.message = (f"refine from trial {start.number}: IPOPT failed ({str(exc).strip().splitlines()[-1]}); "
-                       f"{stands}")
+        why = (f"no time for an IPOPT iteration in its budget ({exc}; {limit})" if isinstance(exc, OutOfTime)
+               else f"IPOPT failed ({str(exc).strip().splitlines()[-1]})")
+        out.message = f"refine from trial {start.number}: {why}; {stands}"
         log(out.message)
         return out
     out.ipopt = res
@@ -558,16 +572,22 @@ def refine_from(problem: SmoothProblem, start: optuna.trial.FrozenTrial, run_tri
 
 def refine(obj: Objective, study: optuna.Study, n: int, run_trial: RunTrial, log: Callable[[str], None] = print,
            stop=None, starts: list[optuna.trial.FrozenTrial] | None = None,
-           problem: SmoothProblem | None = None, budget: float | None = None) -> list[Outcome]:
+           problem: SmoothProblem | None = None, budget: float | None = None,
+           limit: str = "--refine-time") -> list[Outcome]:
     """Refine the best n feasible trials of the study (or `starts`); run_trial(params, user_attrs) enqueues the
     params and runs the search's own objective on them, returning the finished trial.
     budget: the refinement's wall time in s, building the smooth model included (None: no limit but MAX_WALL
-    per start); what is left after the build is shared equally by the starts still to come."""
+    per start); what is left after the build is shared equally by the starts still to come. Below MIN_BUDGET
+    nothing is built. limit: the flag that set the budget, named when it is too short."""
     t_begin = time.perf_counter()
     deadline = math.inf if budget is None else t_begin + budget
     starts = starting_trials(study, n) if starts is None else starts
     if not starts:
         log("refine: no feasible trial to start from; the search's result stands")
+        return []
+    if problem is None and budget is not None and budget < MIN_BUDGET:
+        log(f"refine: the budget of {budget:.1f} s is below the {MIN_BUDGET:g} s that building the smooth model "
+            f"and one IPOPT iteration take; nothing refined, the search's best stands ({limit})")
         return []
     note = ""
     if problem is None:
@@ -581,7 +601,7 @@ def refine(obj: Objective, study: optuna.Study, n: int, run_trial: RunTrial, log
             break
         stands = "the search's best stands" if i == 0 else f"trial {t.number} stands"
         until = time.perf_counter() + (deadline - time.perf_counter()) / (len(starts) - i)
-        outcomes.append(refine_from(problem, t, run_trial, log, stop, note if i == 0 else "", stands, until))
+        outcomes.append(refine_from(problem, t, run_trial, log, stop, note if i == 0 else "", stands, until, limit))
     return outcomes
 
 
@@ -609,12 +629,13 @@ def trial_runner(study: optuna.Study, storage, spec, stop, on_done: Callable[[],
 
 
 def refine_search(study: optuna.Study, storage, spec, stop, n: int, log: Callable[[str], None] = print,
-                  budget: float | None = None) -> list[Outcome]:
+                  budget: float | None = None, limit: str = "--refine-time") -> list[Outcome]:
     """What `tuning.search --refine N` runs after the search loop and before the export, within `budget` s. A
     failure of the refinement itself (building the smooth model, IPOPT) is reported and leaves the search's
     result to export."""
     try:
-        return refine(spec.objective, study, n, trial_runner(study, storage, spec, stop), log, stop, budget=budget)
+        return refine(spec.objective, study, n, trial_runner(study, storage, spec, stop), log, stop, budget=budget,
+                      limit=limit)
     except (RuntimeError, ArithmeticError) as exc:  # SimulationError is a RuntimeError too
         log(f"refine failed ({str(exc).strip().splitlines()[-1] if str(exc).strip() else type(exc).__name__}); "
             "the search's best stands")

@@ -116,6 +116,9 @@ class SearchConfig:
             raise InputError("--multi-objective: needs two or more scenarios, one objective each")
         check_refine(self.refine, self.scenarios, self.multi_objective, self.robust, self.drive,  # --refine
                      self.refine_time)
+        if self.refine and self.timeout and self.refine_time is not None and self.refine_time >= self.timeout:
+            raise InputError(f"--refine-time: expected less than --timeout ({self.timeout:g} s), got "
+                             f"{self.refine_time:g}")
         check_storage(self.storage)
 
     @property
@@ -247,8 +250,7 @@ def run_search(cfg: SearchConfig, log: Callable[[str], None] = print, restore_si
             bar.update(n)
 
         t0 = time.perf_counter()
-        # --timeout bounds the whole command's trials: with --refine the search gets the first half of it
-        search_timeout = cfg.timeout / 2 if cfg.timeout and cfg.refine else cfg.timeout
+        search_timeout = search_time_limit(cfg)
         deadline = time.time() + search_timeout if search_timeout else float("inf")
         used = [0]
 
@@ -275,9 +277,9 @@ def run_search(cfg: SearchConfig, log: Callable[[str], None] = print, restore_si
         # --refine: after the search, before the best is chosen, so that the export picks a better refined trial
         refine_wall, budget = 0.0, None
         if cfg.refine and not interrupted and not stop.aborted:
-            budget = refine_budget(cfg, study, wall if n_run else None)
+            budget, limit = refine_budget(cfg, study, wall if n_run else None)
             t_refine = time.perf_counter()
-            refine_search(study, storage, spec, stop, cfg.refine, log, budget)
+            refine_search(study, storage, spec, stop, cfg.refine, log, budget, limit)
             refine_wall = time.perf_counter() - t_refine
             interrupted = interrupted or stop.requested
         # --refine end
@@ -309,9 +311,19 @@ def run_search(cfg: SearchConfig, log: Callable[[str], None] = print, restore_si
                             refine_wall, budget)
 
 
-def refine_budget(cfg: SearchConfig, study: optuna.Study, search_wall: float | None) -> float:
-    """--refine's wall time in s: --refine-time, else as long as the search's trials took in this run (with
-    --trials 0, the summed durations of the study's own trials), and never past --timeout."""
+def search_time_limit(cfg: SearchConfig) -> float | None:
+    """The search's trials' share of --timeout in s: all of it, or with --refine what --refine-time leaves (by
+    default half), so that the command ends by --timeout."""
+    if not cfg.timeout or not cfg.refine:
+        return cfg.timeout
+    return cfg.timeout - cfg.refine_time if cfg.refine_time is not None else cfg.timeout / 2
+
+
+def refine_budget(cfg: SearchConfig, study: optuna.Study, search_wall: float | None) -> tuple[float, str]:
+    """--refine's wall time in s, and the flag that set it: --refine-time, else as long as the search's trials
+    took in this run (with --trials 0, the summed durations of the study's own trials: evaluation time, which
+    with several workers exceeds their wall time), and never past --timeout."""
+    limit = "--refine-time"
     if cfg.refine_time is not None:
         budget = cfg.refine_time
     elif search_wall is not None:
@@ -319,9 +331,9 @@ def refine_budget(cfg: SearchConfig, study: optuna.Study, search_wall: float | N
     else:
         budget = sum(trial_seconds(t) for t in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
                      if t.user_attrs.get("source") != "refine")
-    if cfg.timeout:
-        budget = min(budget, cfg.timeout - (search_wall or 0.0))
-    return max(budget, 0.0)
+    if cfg.timeout and cfg.timeout - (search_wall or 0.0) < budget:
+        budget, limit = cfg.timeout - (search_wall or 0.0), "--timeout"
+    return max(budget, 0.0), limit
 
 
 def infeasible_path(path: Path) -> Path:
@@ -368,8 +380,8 @@ def build_parser() -> ArgumentParser:
     n.add_argument("--total", type=int, default=None, metavar="N",
                    help="run until the study holds N trials in total (finishes an interrupted job)")
     ap.add_argument("--timeout", type=float, default=None, metavar="S",
-                    help="stop after this many seconds: the search's trials, and a --refine after them (the "
-                         "search then gets the first half)")
+                    help="stop after this many seconds (default: no limit): the search's trials, and a --refine "
+                         "after them (the search then gets what --refine-time leaves, by default half)")
     ap.add_argument("--sampler", choices=SAMPLERS, default=None,
                     help="Optuna sampler (default tpe; nsga2 with --multi-objective)")
     ap.add_argument("--cost", choices=COSTS, default="ise", help="tracking cost on e1")
@@ -405,7 +417,8 @@ def build_parser() -> ArgumentParser:
                          "0: off; scenarios 1 and 2 only; docs/refine.md)")
     ap.add_argument("--refine-time", type=float, default=None, metavar="S",
                     help="wall-time budget of --refine in seconds, building its model included (default: as long "
-                         "as the search's trials took in this run; with --trials 0, the study's trials' durations)")
+                         "as the search's trials took in this run; with --trials 0, the study's trials' durations; "
+                         "never past --timeout; below 10 s nothing is refined)")
     add_requirement_options(ap)
     add_run_options(ap)
     return ap
