@@ -49,7 +49,7 @@ from model.scenarios import get_scenario
 from .objective import Objective
 from .requirements import TIME_EPS, TUNER_BAND, tuner_bound
 from .space import SPACES, param_name
-from .study import feasible
+from .study import feasible, trial_seconds
 
 SMOOTH_SCENARIOS = (1, 2)  # 3 and 4 are sampled with a delay and saturated (4 also quantised, noisy): no gradient
 # The gradient runs: tighter than the trials' 1e-6, so that IPOPT's line search sees a smooth cost; the AD agrees
@@ -86,7 +86,7 @@ class OutOfTime(RuntimeError):
 
 
 def check_refine(n: int, scenarios, multi_objective: bool, robust: int, drive: dict | None = None,
-                 budget: float | None = None) -> None:
+                 budget: float | None = None, timeout: float | None = None) -> None:
     """Everything --refine needs, checked before anything is created; InputError names the flag."""
     if n < 0:
         raise InputError(f"--refine: expected N >= 0 starting trials (0: off), got {n}")
@@ -96,6 +96,8 @@ def check_refine(n: int, scenarios, multi_objective: bool, robust: int, drive: d
         if budget is not None:
             raise InputError("--refine-time: only with --refine")
         return
+    if timeout and budget is not None and budget >= timeout:
+        raise InputError(f"--refine-time: expected less than --timeout ({timeout:g} s), got {budget:g}")
     if multi_objective:
         raise InputError("--refine: not with --multi-objective (the refinement minimises one value)")
     if robust:
@@ -109,6 +111,11 @@ def check_refine(n: int, scenarios, multi_objective: bool, robust: int, drive: d
         sc = get_scenario(s, **(drive or {}))
         if sc.settings.sampled:
             raise InputError(f"--refine: scenario {s} is sampled here (--sample-rate): no gradient")
+
+
+def _requested(stop) -> bool:
+    """A Ctrl-C (GracefulStop) asked the refinement to stop; stop may be None."""
+    return stop is not None and stop.requested
 
 
 # --------------------------------------------------------------------------------------------- the smooth model
@@ -155,7 +162,7 @@ class _Model(ca.Callback):
         if time.perf_counter() + need > self.until:
             self.timed_out = True
             return True
-        return self.stop is not None and self.stop.requested
+        return _requested(self.stop)
 
     def values(self, x) -> np.ndarray:
         x = np.asarray(x, float).ravel()
@@ -392,16 +399,14 @@ def solve(problem: SmoothProblem, x_start: np.ndarray, stop=None, max_iter: int 
     }
     solver = ca.nlpsol("refine", "ipopt", {"x": x, "f": problem.cost(y) / f0, "g": g}, opts)
     lower, upper = np.fmax(problem.lower, x_start - TRUST), np.fmin(problem.upper, x_start + TRUST)
-    sol = solver(x0=x_start, lbx=lower, ubx=upper, lbg=-np.inf,
-                 ubg=[r.upper for r in problem.rows])
+    ub = np.array([r.upper for r in problem.rows])
+    sol = solver(x0=x_start, lbx=lower, ubx=upper, lbg=-np.inf, ubg=ub)
     stats = solver.stats()
     model.until = math.inf  # scoring the points below may take one more run
     status = str(stats.get("return_status", "?"))
     if model.timed_out:
         status = f"stopped at its time budget ({status})"
     x_last = np.clip(np.asarray(sol["x"], float).ravel(), lower, upper)
-    model.values(x_last)
-    ub = np.array([r.upper for r in problem.rows])
 
     def score(y):
         gv = np.array([float(v) for v in problem.constraints(y)]) - ub
@@ -487,13 +492,6 @@ def _why(t: optuna.trial.FrozenTrial | None, start: optuna.trial.FrozenTrial) ->
     return f"trial {t.number} {sum(t.values):.5g} not better"
 
 
-def trial_seconds(t: optuna.trial.FrozenTrial) -> float:
-    """How long the trial's own evaluation took (s): what each candidate the refinement records costs."""
-    if t.datetime_start is None or t.datetime_complete is None:
-        return 0.0
-    return max((t.datetime_complete - t.datetime_start).total_seconds(), 0.0)
-
-
 def refine_from(problem: SmoothProblem, start: optuna.trial.FrozenTrial, run_trial: RunTrial,
                 log: Callable[[str], None] = print, stop=None, note: str = "",
                 stands: str = "the search's best stands", until: float = math.inf,
@@ -527,9 +525,9 @@ def refine_from(problem: SmoothProblem, start: optuna.trial.FrozenTrial, run_tri
                               f"({res.worst_row}, in units of its tolerance or bound)"))
     x_start = np.clip(x_start, problem.lower, problem.upper)
     step = res.x - x_start
-    if not np.any(np.abs(step) > 1e-12) or (stop is not None and stop.requested):
+    if not np.any(np.abs(step) > 1e-12) or _requested(stop):
         out.wall = time.perf_counter() - t0
-        why = "interrupted" if stop is not None and stop.requested else "IPOPT did not move"
+        why = "interrupted" if _requested(stop) else "IPOPT did not move"
         out.message = f"refine from trial {start.number}: {why} ({how}); {stands}"
         log(out.message)
         return out
@@ -542,7 +540,7 @@ def refine_from(problem: SmoothProblem, start: optuna.trial.FrozenTrial, run_tri
         candidates.append(("the best smooth-feasible point IPOPT visited", "visited", res.visited))
     candidates += [(f"{frac:g} of the step", frac, x_start + frac * step) for frac in BACKTRACK]
     for k, (what, frac, x) in enumerate(candidates[:MAX_TRIALS]):
-        if stop is not None and stop.requested:
+        if _requested(stop):
             reasons.append("interrupted")
             break
         if k and time.perf_counter() + trial_seconds(start) > until:  # IPOPT's own point is always tried
@@ -597,10 +595,11 @@ def refine(obj: Objective, study: optuna.Study, n: int, run_trial: RunTrial, log
         note += ")" if budget is None else f" of the budget of {budget:.1f} s)"
     outcomes = []
     for i, t in enumerate(starts):
-        if stop is not None and stop.requested:
+        if _requested(stop):
             break
         stands = "the search's best stands" if i == 0 else f"trial {t.number} stands"
-        until = time.perf_counter() + (deadline - time.perf_counter()) / (len(starts) - i)
+        now = time.perf_counter()
+        until = now + (deadline - now) / (len(starts) - i)
         outcomes.append(refine_from(problem, t, run_trial, log, stop, note if i == 0 else "", stands, until, limit))
     return outcomes
 

@@ -36,7 +36,7 @@ from model.errors import InputError
 from .cli import ArgumentParser, add_run_options, drive_overrides, parse_scenario, run_cli
 from .objective import COSTS, Objective
 from .paths import check_output_file
-from .refine import check_refine, refine_search, trial_seconds  # --refine
+from .refine import check_refine, refine_search  # --refine
 from .requirements import EXAMPLE, Requirement, load_requirements, parse_requirement
 from .space import SPACES, gains_to_params, params_to_gains
 from .storage import DEFAULT_STORAGE, check_storage, client_commands, open_storage, storage_path, study_names
@@ -55,6 +55,7 @@ from .study import (
     named_constraints,
     pareto_front,
     record_best,
+    trial_seconds,
 )
 from .tables import format_table
 from .verdict import plain, verdict_rows, verdict_table, violations_text
@@ -115,10 +116,7 @@ class SearchConfig:
         if self.multi_objective and len(set(self.scenarios)) < 2:
             raise InputError("--multi-objective: needs two or more scenarios, one objective each")
         check_refine(self.refine, self.scenarios, self.multi_objective, self.robust, self.drive,  # --refine
-                     self.refine_time)
-        if self.refine and self.timeout and self.refine_time is not None and self.refine_time >= self.timeout:
-            raise InputError(f"--refine-time: expected less than --timeout ({self.timeout:g} s), got "
-                             f"{self.refine_time:g}")
+                     self.refine_time, self.timeout)
         check_storage(self.storage)
 
     @property
@@ -331,8 +329,9 @@ def refine_budget(cfg: SearchConfig, study: optuna.Study, search_wall: float | N
     else:
         budget = sum(trial_seconds(t) for t in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
                      if t.user_attrs.get("source") != "refine")
-    if cfg.timeout and cfg.timeout - (search_wall or 0.0) < budget:
-        budget, limit = cfg.timeout - (search_wall or 0.0), "--timeout"
+    left = cfg.timeout - (search_wall or 0.0) if cfg.timeout else math.inf
+    if left < budget:
+        budget, limit = left, "--timeout"
     return max(budget, 0.0), limit
 
 

@@ -94,6 +94,13 @@ def feasible(t: optuna.trial.FrozenTrial) -> bool:
     return all(v <= 0.0 for v in t.constraints.values())
 
 
+def trial_seconds(t: optuna.trial.FrozenTrial) -> float:
+    """How long the trial's own evaluation took (s); 0 for a trial not started or not finished."""
+    if t.datetime_start is None or t.datetime_complete is None:
+        return 0.0
+    return max((t.datetime_complete - t.datetime_start).total_seconds(), 0.0)
+
+
 def best_trial(study: optuna.Study, multi_objective: bool | None = None) -> optuna.trial.FrozenTrial | None:
     """The best feasible complete trial (Optuna's constraint-aware `best_trial`); for several
     objectives, the trial of the feasible Pareto front (`best_trials`) with the least sum."""

@@ -9,7 +9,7 @@ import optuna
 import pandas as pd
 from optuna.trial import TrialState
 
-from .study import best_trial, counts, feasible
+from .study import best_trial, counts, feasible, trial_seconds
 
 WITHIN = 0.01  # "within 1 % of the best"
 
@@ -37,8 +37,7 @@ def study_row(study: optuna.Study) -> dict[str, Any]:
     row["best gains"] = ", ".join(f"{k}={v:.4g}" for k, v in sorted(best.params.items()))
     running, busy = math.inf, 0.0  # busy: the trials' own durations, not the idle time between two runs
     for t in sorted(trials, key=lambda t: t.number):
-        if t.datetime_start is not None and t.datetime_complete is not None:
-            busy += (t.datetime_complete - t.datetime_start).total_seconds()
+        busy += trial_seconds(t)
         if t.state == TrialState.COMPLETE and feasible(t):
             running = min(running, sum(t.values))
         if running <= best_value + WITHIN * abs(best_value):
