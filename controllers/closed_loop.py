@@ -15,7 +15,9 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import io
+import threading
 import time
+from collections import OrderedDict
 from dataclasses import dataclass, field
 
 import casadi as ca
@@ -24,13 +26,14 @@ import numpy as np
 from model import DeltaParams, DeltaRobot
 from model.dae import IntegratorOptions, compiled, make_formulation, make_integrator
 from model.disturbances import disturbance
-from model.errors import InputError, RunError, check_horizon
+from model.errors import InputError, check_horizon
 from model.scenarios import LoopSettings, Scenario, get_scenario
 from model.trajectories import HOME, make_reference
 
 from . import get_controller
 from .base import Gains
 from .drive import BIG, applied, drive_values, friction, sensing_values
+from .errors import SimulationError
 from .layout import DRIVE_BLOCKS, ParamLayout
 from .results import CONVERGENCE_BAND, QUAD_NAMES, SETTLE_AFTER, CostResult, SimResult, quadrature_integrand
 
@@ -45,10 +48,6 @@ def solver_warnings(text: str) -> tuple[str, ...]:
     """The messages SUNDIALS printed during a call, one per entry (its messages start with "At t = ..."
     or name the solver), without blank lines."""
     return tuple(line.strip() for line in text.splitlines() if line.strip())
-
-
-class SimulationError(RunError):
-    """IDAS failed on a closed-loop run; the message names the controller and scenario."""
 
 
 @dataclass
@@ -313,3 +312,44 @@ class ClosedLoop:
             t=tgrid, theta=arr[0], dtheta=arr[1], theta_ref=arr[2], tau=arr[3], tau_cmd=arr[4],
             p=arr[5], p_ref=arr[6], d=arr[7],
         )
+
+
+SHARED_LOOPS = 16  # loops kept per thread by shared_loop, the least recently used dropped first
+_shared = threading.local()
+
+
+def shared_loop(controller: str, settings: LoopSettings | None = None, params: DeltaParams | None = None,
+                nominal: DeltaParams | None = None) -> ClosedLoop:
+    """The ClosedLoop for these arguments, built once per thread and kept.
+
+    A second tuning job, objective or replay with the same settings in this process reuses the graph and its
+    integrators instead of building them again. The cache is per thread, since a CasADi integrator must not be
+    called from two threads at once; it holds at most `SHARED_LOOPS` loops per thread.
+
+    Parameters
+    ----------
+    controller : str
+        A name of `controllers.CONTROLLERS`.
+    settings : LoopSettings, optional
+        What shapes the graph; the defaults when None.
+    params, nominal : DeltaParams, optional
+        The plant's parameters (the paper's when None) and the controller's model (the plant's when None).
+
+    Returns
+    -------
+    ClosedLoop
+    """
+    settings = (settings or LoopSettings()).resolved("reduced")
+    params = params or DeltaParams()
+    key = (controller, settings, params, None if nominal == params else nominal)
+    cache = getattr(_shared, "loops", None)
+    if cache is None:
+        cache = _shared.loops = OrderedDict()
+    loop = cache.get(key)
+    if loop is None:
+        loop = cache[key] = ClosedLoop(controller, settings, params=params, nominal=nominal)
+        while len(cache) > SHARED_LOOPS:
+            cache.popitem(last=False)
+    else:
+        cache.move_to_end(key)
+    return loop

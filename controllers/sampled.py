@@ -31,6 +31,7 @@ from model.errors import InputError
 from model.scenarios import RK4_MAX_STEP, Scenario
 
 from .drive import applied, friction
+from .errors import SimulationError
 from .layout import DRIVE_BLOCKS, SENSING_BLOCKS
 from .results import CONVERGENCE_BAND, QUAD_NAMES, CostResult, SimResult, quadrature_integrand, tracking
 
@@ -123,8 +124,6 @@ class SampledLoop:
         Xs, Ys, tau_now = self.sim(X0, U, P)
         Xs, Ys = np.asarray(Xs), np.asarray(Ys)
         if not np.all(np.isfinite(Xs[:, -1])):
-            from .closed_loop import SimulationError
-
             raise SimulationError(f"{loop.controller} in scenario {scenario.number} from {start}: the sampled-data "
                                   "run diverged (non-finite state)")
         q_end = Xs[6:21, -1]

@@ -299,6 +299,21 @@ def bench_tuning(n_trials: int) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+SECTIONS = ("build", "runs", "sampled", "scaling", "baseline", "requirements", "tuning", "workers")  # printed order
+
+
+def parse_sections(text: str) -> tuple[str, ...]:
+    """'requirements,tuning' -> the sections to run; 'all' -> every one."""
+    names = [v.strip() for v in text.split(",") if v.strip()]
+    if names == ["all"]:
+        return SECTIONS
+    bad = [v for v in names if v not in SECTIONS]
+    if bad or not names:
+        raise InputError(f"--sections: {'unknown section ' + repr(bad[0]) if bad else 'no section named'} "
+                         f"(expected a comma-separated list of {', '.join(SECTIONS)}, or all)")
+    return tuple(v for v in SECTIONS if v in names)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = ArgumentParser(prog="python -m studies.bench", description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer repeats and trials (under a minute)")
@@ -308,7 +323,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-baseline", action="store_true", help="skip the SciPy baseline (needs the bench extra)")
     ap.add_argument("--postgres", default=os.environ.get("DELTA_TEST_POSTGRES"),
                     help="PostgreSQL URL for the worker benchmark (default $DELTA_TEST_POSTGRES; none: skipped)")
+    ap.add_argument("--sections", default="all", metavar="LIST",
+                    help=f"run only these, comma-separated: {', '.join(SECTIONS)} (default all); the headline "
+                         "lines of the others are left out")
     a = ap.parse_args(argv)
+    sections = parse_sections(a.sections)
     for flag, v in (("--repeat", a.repeat), ("--trials", a.trials)):
         if v is not None and v < 1:  # 0 must not silently mean the default
             raise InputError(f"{flag}: expected at least 1, got {v}")
@@ -317,48 +336,56 @@ def main(argv: list[str] | None = None) -> int:
     optuna.logging.set_verbosity(optuna.logging.ERROR)
     print(f"{jit_status()}; {os.cpu_count()} cores; {datetime.date.today().isoformat()}")
 
-    print("build times", file=sys.stderr)
-    print(format_table(bench_build(repeat), nan="-"))
-    print("\nclosed-loop runs: 10 s, home start, default gains, no dense output", file=sys.stderr)
-    runs = bench_runs(repeat, True, ("reduced", "ode"))
-    if not a.no_interpreted:
-        runs = pd.concat([runs, bench_runs(max(3, repeat // 3), False, ("reduced",))], ignore_index=True)
-    print(format_table(runs, nan="-"))
-    print("\nsampled-data control: BSMC, 10 s at 1 kHz", file=sys.stderr)
-    samp = bench_sampled(repeat, python_loop=not a.quick)
-    print(format_table(samp, nan="-"))
-    print("\nscaling: BSMC, scenario 2", file=sys.stderr)
-    print(format_table(bench_scaling(repeat), nan="-"))
-    base = None
-    if not a.no_baseline:
+    runs = samp = base = req = tun = work = None
+    if "build" in sections:
+        print("build times", file=sys.stderr)
+        print(format_table(bench_build(repeat), nan="-"))
+    if "runs" in sections:
+        print("\nclosed-loop runs: 10 s, home start, default gains, no dense output", file=sys.stderr)
+        runs = bench_runs(repeat, True, ("reduced", "ode"))
+        if not a.no_interpreted:
+            runs = pd.concat([runs, bench_runs(max(3, repeat // 3), False, ("reduced",))], ignore_index=True)
+        print(format_table(runs, nan="-"))
+    if "sampled" in sections:
+        print("\nsampled-data control: BSMC, 10 s at 1 kHz", file=sys.stderr)
+        samp = bench_sampled(repeat, python_loop=not a.quick)
+        print(format_table(samp, nan="-"))
+    if "scaling" in sections:
+        print("\nscaling: BSMC, scenario 2", file=sys.stderr)
+        print(format_table(bench_scaling(repeat), nan="-"))
+    if not a.no_baseline and "baseline" in sections:
         print("\nagainst the NumPy + scipy.integrate.solve_ivp baseline, matched accuracy", file=sys.stderr)
         if a.quick:
             base = bench_baseline(1, ("bsmc",), (2,), ("BDF",))
         else:
             base = bench_baseline(3, tuple(CONTROLLERS), (1, 2), BASELINE_METHODS)
         print(format_table(base, nan="-"))
-    print("\nrequirements: per-trial cost against the cost-only run, BSMC, 10 s", file=sys.stderr)
-    req = bench_requirements(repeat)
-    print(format_table(req, nan="-"))
-    print(f"\ntuning throughput, {trials} trials, BSMC, scenario 2, TPE", file=sys.stderr)
-    tun = bench_tuning(trials)
-    print(format_table(tun, nan="-"))
-    wt = 100 if a.quick else 400
-    print(f"\nparallel workers, {wt}-trial BSMC study, scenario 2, TPE (whole command, worker start-up included)",
-          file=sys.stderr)
-    work = bench_workers(wt, None if a.quick else a.postgres)  # PostgreSQL alone takes a minute
-    print(format_table(work, nan="-"))
+    if "requirements" in sections:
+        print("\nrequirements: per-trial cost against the cost-only run, BSMC, 10 s", file=sys.stderr)
+        req = bench_requirements(repeat)
+        print(format_table(req, nan="-"))
+    if "tuning" in sections:
+        print(f"\ntuning throughput, {trials} trials, BSMC, scenario 2, TPE", file=sys.stderr)
+        tun = bench_tuning(trials)
+        print(format_table(tun, nan="-"))
+    if "workers" in sections:
+        wt = 100 if a.quick else 400
+        print(f"\nparallel workers, {wt}-trial BSMC study, scenario 2, TPE (whole command, worker start-up "
+              "included)", file=sys.stderr)
+        work = bench_workers(wt, None if a.quick else a.postgres)  # PostgreSQL alone takes a minute
+        print(format_table(work, nan="-"))
 
     def med(c, s, jit=True, form="reduced"):
         r = runs[(runs.controller == c) & (runs.scenario == s) & (runs.jit == jit) & (runs.formulation == form)]
         return float(r["median [ms]"].iloc[0])
 
     print()
-    print(f"build_bsmc_s: {float(runs[(runs.controller == 'bsmc') & runs.jit]['build [s]'].iloc[0]):.3f}")
-    print(f"run_bsmc_s2_ms_reduced: {med('bsmc', 2):.2f}")
-    print(f"run_bsmc_s2_ms_ode: {med('bsmc', 2, form='ode'):.2f}")
-    if not a.no_interpreted:
-        print(f"jit_speedup_bsmc_s2: {med('bsmc', 2, False) / med('bsmc', 2):.1f}")
+    if runs is not None:
+        print(f"build_bsmc_s: {float(runs[(runs.controller == 'bsmc') & runs.jit]['build [s]'].iloc[0]):.3f}")
+        print(f"run_bsmc_s2_ms_reduced: {med('bsmc', 2):.2f}")
+        print(f"run_bsmc_s2_ms_ode: {med('bsmc', 2, form='ode'):.2f}")
+        if not a.no_interpreted:
+            print(f"jit_speedup_bsmc_s2: {med('bsmc', 2, False) / med('bsmc', 2):.1f}")
     if base is not None:
         sel = base[(base.controller == "bsmc") & (base.scenario == 2) & base.implementation.str.startswith("scipy")
                    & (base.status == "ok")]
@@ -368,15 +395,19 @@ def main(argv: list[str] | None = None) -> int:
         if len(sel):
             print(f"speedup_vs_scipy_bsmc_s2_ode: {float(sel['ratio'].min()):.0f}")
             print(f"speedup_vs_scipy_bsmc_s2_reduced: {float(sel['ratio vs reduced'].min()):.0f}")
-    print(f"sampled_1khz_10s_ms: {float(samp['median [ms]'].iloc[0]):.1f}")
-    if len(samp) > 2:
-        ms = samp["median [ms]"]
-        print(f"mapaccum_speedup_vs_python_loop: {float(ms.iloc[2] / ms.iloc[0]):.1f}")
-    for sc in (2, 3):
-        r = req[(req.scenario == sc) & req.what.str.startswith("Objective")]
-        print(f"requirements_cost_ratio_s{sc}: {float(r['ratio'].iloc[0]):.2f}")
-    print(f"trials_per_s_default_storage: {float(tun['trials/s'].iloc[0]):.1f}")
-    for label, key in (("journal file (default)", "journal"), ("postgresql", "postgres")):
+    if samp is not None:
+        print(f"sampled_1khz_10s_ms: {float(samp['median [ms]'].iloc[0]):.1f}")
+        if len(samp) > 2:
+            ms = samp["median [ms]"]
+            print(f"mapaccum_speedup_vs_python_loop: {float(ms.iloc[2] / ms.iloc[0]):.1f}")
+    if req is not None:
+        for sc in (2, 3):
+            r = req[(req.scenario == sc) & req.what.str.startswith("Objective")]
+            print(f"requirements_cost_ratio_s{sc}: {float(r['ratio'].iloc[0]):.2f}")
+    if tun is not None:
+        print(f"trials_per_s_default_storage: {float(tun['trials/s'].iloc[0]):.1f}")
+    storages = (("journal file (default)", "journal"), ("postgresql", "postgres"))
+    for label, key in storages if work is not None else ():
         w = work[(work.storage == label) & (work.workers == 2)]
         if len(w) and not np.isfinite(w["speedup"].iloc[0]):
             print(f"two_worker_speedup_{key}: FAILED (see the table)")

@@ -9,7 +9,7 @@ import numpy as np
 import pandas as pd
 
 from controllers import CONTROLLERS, BSMCGains
-from controllers.closed_loop import ClosedLoop
+from controllers.closed_loop import shared_loop
 from controllers.lyapunov import errors_along, v2dot
 from model.errors import InputError
 from model.params import write_text_atomic
@@ -34,7 +34,7 @@ PAPER_CONVERGENCE = {  # s, as the paper states them (Sec. 4)
 def run_all(duration: float = 10.0, dt: float = 1e-3) -> dict:
     runs = {}
     for c in CONTROLLERS:
-        loop = ClosedLoop(c)
+        loop = shared_loop(c)
         for s in (1, 2):
             runs[c, s] = (loop.run(scenario=s, duration=duration, dt=dt), loop)
     return runs

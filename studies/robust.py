@@ -15,7 +15,7 @@ import numpy as np
 import pandas as pd
 from tqdm import tqdm
 
-from controllers.closed_loop import ClosedLoop
+from controllers.closed_loop import shared_loop
 from controllers.results import SHOWN_METRICS
 from model.errors import InputError
 from model.params import write_text_atomic
@@ -39,7 +39,7 @@ def robust_samples(controller: str, scenario: int, n: int, seed: int, gains_path
     """Each draw replaces the payload, the paper disturbance's phase and the noise seed of the scenario."""
     gains = load_gains(gains_path, controller=controller).gains if gains_path else None
     base = get_scenario(scenario, disturbance, seed=seed, scale=disturbance_scale, **(drive or {}))
-    loop = ClosedLoop(controller, base.settings.replace(trajectory=trajectory))
+    loop = shared_loop(controller, base.settings.replace(trajectory=trajectory))
     rows = []
     for i, d in enumerate(tqdm(draws(n, seed), file=sys.stderr, unit="sample", mininterval=0.5)):
         res = loop.run(gains, d.apply(base), start=start, duration=duration, dt=1e-3)

@@ -5,10 +5,12 @@ A single tuning run cannot carry a claim about the tuner: this runs `tuning.sear
 and prints one row per seed (whether the exported gains meet every requirement in the
 1 ms replay of the verdict, their cost against the baseline's, the worst joint's
 convergence time and RMS after 1 s), then the median and range over the seeds.
+`--out DIR` keeps each seed's journal and gains (`DIR/s<seed>.log`, `DIR/s<seed>.yaml`).
 """
 
 from __future__ import annotations
 
+import contextlib
 import sys
 import tempfile
 from pathlib import Path
@@ -20,7 +22,7 @@ from controllers import CONTROLLERS
 from model.errors import InputError
 from tuning.cli import ArgumentParser, parse_scenario, run_cli
 from tuning.objective import COSTS
-from tuning.paths import check_output_file
+from tuning.paths import check_output_dir, check_output_file
 from tuning.search import SearchConfig, add_requirement_options, parse_requirements, run_search
 from tuning.tables import format_table
 
@@ -84,14 +86,25 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--trials", type=int, default=200, metavar="N", help="trials per seed")
     ap.add_argument("--cost", choices=COSTS, default="ise", help="tracking cost on e1")
     ap.add_argument("--csv", default=None, metavar="PATH", help="also write the per-seed table here")
+    ap.add_argument("--out", default=None, metavar="DIR",
+                    help="keep each seed's journal and exported gains here, s<seed>.log and s<seed>.yaml "
+                         "(s<seed>.infeasible.yaml when it meets no requirement set); default: a temporary "
+                         "folder, removed at the end")
     add_requirement_options(ap)
     a = ap.parse_args(argv)
     if a.trials < 1:
         raise InputError(f"--trials: expected at least 1, got {a.trials}")
     reqs = parse_requirements(a.require, a.requirements)
     check_output_file(a.csv, "--csv")
+    check_output_dir(a.out, "--out")
+    if a.out:  # each seed needs a fresh storage: a journal left there would be continued, not restarted
+        for seed in a.seeds:
+            for name in (f"s{seed}.log", f"s{seed}.yaml", f"s{seed}.infeasible.yaml"):
+                if (Path(a.out) / name).exists():
+                    raise InputError(f"--out: {Path(a.out) / name} exists; give a folder without seed {seed}'s "
+                                     "files (each seed runs in a fresh storage)")
     rows = []
-    with tempfile.TemporaryDirectory(prefix="delta-seeds-") as tmp:
+    with (contextlib.nullcontext(a.out) if a.out else tempfile.TemporaryDirectory(prefix="delta-seeds-")) as tmp:
         for seed in a.seeds:
             cfg = SearchConfig(scenarios=tuple(a.scenario), controller=a.controller, trials=a.trials, cost=a.cost,
                                seed=seed, requirements=reqs, storage=f"journal:{Path(tmp) / f's{seed}.log'}",

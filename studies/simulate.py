@@ -3,24 +3,26 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 import sys
 from pathlib import Path
 
 import pandas as pd
 
 from controllers import get_controller
-from controllers.closed_loop import DEFAULT_OPTIONS, ClosedLoop
+from controllers.closed_loop import DEFAULT_OPTIONS, shared_loop
 from controllers.results import SimResult, shown_metrics
 from model import DeltaParams, DeltaRobot
 from model.dae import FORMULATIONS
-from model.errors import check_horizon
+from model.errors import InputError, check_horizon
 from model.params import write_text_atomic
 from model.scenarios import get_scenario
 from model.trajectories import make_reference
 from tuning.cli import ArgumentParser, add_run_options, controller_arg, drive_overrides, parse_scenario, run_cli
-from tuning.gains_io import load_gains
+from tuning.gains_io import GainsFile, GainsFileError, load_gains
 from tuning.objective import Objective
 from tuning.paths import check_output_file
+from tuning.requirements import Requirement, RequirementError, parse_requirement
 from tuning.search import add_requirement_options, parse_requirements
 from tuning.tables import format_table
 from tuning.verdict import verdict_rows, verdict_table
@@ -60,7 +62,7 @@ def simulate(
     make_reference(trajectory, robot, settings.soft_start).check_reachable(robot, duration)
     if settings.options is None:  # a single run reports what the solver said (tuning keeps it quiet)
         settings = settings.replace(options=dataclasses.replace(DEFAULT_OPTIONS, warnings=True))
-    loop = ClosedLoop(controller, settings, params=params)
+    loop = shared_loop(controller, settings, params)
     return loop.run(gains, sc, start=start, duration=duration, dt=dt)
 
 
@@ -69,31 +71,40 @@ def main(argv: list[str] | None = None) -> int:
     controller_arg(ap, default=None, help_="control law (default: the one in --gains, else bsmc)")
     ap.add_argument("--scenario", type=parse_scenario, default=1,
                     help="1 nominal, 2 disturbed, 3 drive limits, 4 robust")
-    ap.add_argument("--gains", help="gains YAML (as exported by tuning.search)")
-    ap.add_argument("--params", help="plant parameters YAML (DeltaParams); default: the paper's")
+    ap.add_argument("--gains", help="gains YAML (as exported by tuning.search); its model, formulation and "
+                                    "requirements are the replay's unless a flag says otherwise")
+    ap.add_argument("--params", help="plant parameters YAML (DeltaParams); default: the --gains YAML's model, "
+                                     "else the paper's")
     add_run_options(ap)
     ap.add_argument("--duration", type=float, default=10.0, help="horizon [s]")
     ap.add_argument("--dt", type=float, default=1e-3, help="output step [s]")
     ap.add_argument("--formulation", default=None, choices=sorted(FORMULATIONS),
-                    help="plant model (default reduced; scenarios 3 and 4 run the ode plant with fixed RK4 steps)")
+                    help="plant model (default: the --gains YAML's, else reduced; scenarios 3 and 4 run the ode "
+                         "plant with fixed RK4 steps)")
     ap.add_argument("--csv", help="write the time series here")
     ap.add_argument("--plot", help="write a PNG figure here")
     add_requirement_options(ap)
+    ap.add_argument("--max-torque", type=float, default=None, metavar="NM",
+                    help="peak |tau_cmd| limit of the verdict in N m, replaces the peak requirement (default: the "
+                         "--gains YAML's, else the drive's tau_max or 1.002 x the baseline's peak)")
     a = ap.parse_args(argv)
-    reqs = parse_requirements(a.require, a.requirements)
     check_output_file(a.csv, "--csv")
     check_output_file(a.plot, "--plot")
+    gf = None
     if a.gains:
         gf = load_gains(a.gains, controller=a.controller)  # an explicit --controller must match the file
         a.controller = gf.controller
-        note = tuned_conditions_differ(gf.tuned, a)
+    a.controller = a.controller or "bsmc"
+    rp = replay_conditions(a, gf)
+    if gf is not None:
+        note = tuned_conditions_differ(gf.tuned, a, rp.overrides)
         if note:
             print(f"note: {note}", file=sys.stderr)
-    a.controller = a.controller or "bsmc"
-    params = DeltaParams.from_yaml(a.params) if a.params else None
+    # built before the run: bad requirements are refused before anything is written
+    obj = verdict_objective(a, rp) if a.gains or rp.requirements or rp.max_torque is not None else None
     res = simulate(
-        a.controller, a.scenario, a.gains, params, a.trajectory, a.start, a.disturbance, a.seed,
-        a.disturbance_scale, a.duration, a.dt, a.formulation, drive_overrides(a),
+        a.controller, a.scenario, a.gains, rp.params, a.trajectory, a.start, a.disturbance, a.seed,
+        a.disturbance_scale, a.duration, a.dt, rp.formulation, drive_overrides(a),
     )
     print(f"{a.controller}, scenario {a.scenario}, start {a.start}, {a.trajectory}, {a.duration:g} s")
     print(format_metrics(res.metrics()))
@@ -108,38 +119,111 @@ def main(argv: list[str] | None = None) -> int:
 
         plot_run(res, a.plot)
         print(f"plot: {a.plot}")
-    if a.gains or reqs:
-        print(verdict_text(a, reqs, res))
+    if obj is not None:
+        print(verdict_text(obj, gf.gains if gf is not None else obj.default_gains, res))
     return 0
 
 
-def tuned_conditions_differ(tuned: dict, a) -> str | None:
-    """One line when the replay's conditions differ from those the YAML says the gains were tuned on."""
-    if not tuned:
-        return None
+@dataclasses.dataclass(frozen=True)
+class Replay:
+    """The plant, formulation and requirements a run replays: the flags', else the --gains YAML's.
+    overrides: where a flag replaced what the YAML records, one phrase each (for the note)."""
+
+    params: DeltaParams | None = None
+    formulation: str | None = None
+    requirements: tuple[Requirement, ...] = ()
+    max_torque: float | None = None
+    overrides: tuple[str, ...] = ()
+
+
+def replay_conditions(a, gf: GainsFile | None) -> Replay:
+    """A flag given wins over the YAML; a YAML key missing (older files) means the command's default."""
+    if a.max_torque is not None and not (math.isfinite(a.max_torque) and a.max_torque > 0):
+        raise InputError(f"--max-torque: expected a positive torque in N m, got {a.max_torque!r}")
+    params = DeltaParams.from_yaml(a.params) if a.params else None
+    stated = bool(a.require or a.requirements)
+    reqs = parse_requirements(a.require, a.requirements)
+    if gf is None:
+        return Replay(params, a.formulation, reqs, a.max_torque)
+    tuned, src = gf.tuned, f"{a.gains}: tuned"
+    y_reqs = yaml_requirements(tuned, src)
+    y_max = tuned.get("max_torque")
+    if y_max is not None and (isinstance(y_max, bool) or not isinstance(y_max, (int, float))
+                              or not (math.isfinite(y_max) and y_max > 0)):
+        raise GainsFileError(f"{src}.max_torque: expected a positive torque in N m or null, got {y_max!r}")
+    y_form = tuned.get("formulation")
+    if y_form is not None and y_form not in FORMULATIONS:
+        raise GainsFileError(f"{src}.formulation: expected one of {', '.join(sorted(FORMULATIONS))}, got {y_form!r}")
+    over = []
+    if params is not None and gf.model is not None and params != gf.model:
+        y_model = gf.model.to_dict()
+        changed = [k for k, v in params.to_dict().items() if v != y_model[k]]
+        over.append(f"plant --params {a.params} (tuned: {', '.join(f'{k}={y_model[k]:g}' for k in changed)})")
+    formulation = a.formulation
+    sampled = get_scenario(a.scenario, **drive_overrides(a)).settings.sampled
+    if formulation is not None:
+        if y_form is not None and formulation != y_form:
+            over.append(f"formulation {formulation} (tuned: {y_form})")
+    elif y_form is not None and sampled and y_form != "ode":  # a sampled loop runs the ode plant only
+        over.append(f"formulation ode+rk4 (tuned: {y_form}; a sampled loop runs the ode plant)")
+    else:
+        formulation = y_form
+    if stated:
+        if [str(r) for r in reqs] != list(tuned.get("requirements_stated") or []):
+            over.append(f"requirements {', '.join(map(str, reqs))} (tuned: "
+                        f"{', '.join(tuned.get('requirements_stated') or []) or 'the defaults'})")
+    else:  # the YAML's, less those scoped to another scenario (which do not apply to this run)
+        reqs = tuple(r for r in y_reqs if r.scenario in (None, a.scenario))
+    max_torque = a.max_torque
+    if max_torque is None:
+        max_torque = None if y_max is None else float(y_max)
+    elif max_torque != y_max:
+        over.append(f"max torque {max_torque:g} N m (tuned: {'none' if y_max is None else f'{y_max:g} N m'})")
+    return Replay(params or gf.model, formulation, reqs, max_torque, tuple(over))
+
+
+def yaml_requirements(tuned: dict, src: str) -> tuple[Requirement, ...]:
+    texts = tuned.get("requirements_stated") or []
+    if not isinstance(texts, list):
+        raise GainsFileError(f"{src}.requirements_stated: expected a list of requirements, got {texts!r}")
+    try:
+        return tuple(parse_requirement(t, f"{src}.requirements_stated") for t in texts)
+    except RequirementError as exc:  # the message names the field already
+        raise GainsFileError(str(exc)) from None
+
+
+def tuned_conditions_differ(tuned: dict, a, overrides: tuple[str, ...] = ()) -> str | None:
+    """One line when the replay's conditions differ from those the YAML says the gains were tuned on;
+    overrides: the flags that replaced what the YAML records (Replay.overrides)."""
     diffs = []
     if "scenarios" in tuned and a.scenario not in tuned["scenarios"]:
         diffs.append(f"scenario {a.scenario} (tuned on {', '.join(map(str, tuned['scenarios']))})")
     for key in ("trajectory", "start"):
         if key in tuned and tuned[key] != getattr(a, key):
             diffs.append(f"{key} {getattr(a, key)} (tuned: {tuned[key]})")
-    if tuned.get("disturbance_scale", 1.0) != a.disturbance_scale:
-        diffs.append(f"disturbance scale {a.disturbance_scale:g} (tuned: {tuned['disturbance_scale']:g})")
+    tuned_scale = tuned.get("disturbance_scale", 1.0)  # older files: tuned at the scenario's own amplitude
+    if tuned and tuned_scale != a.disturbance_scale:
+        diffs.append(f"disturbance scale {a.disturbance_scale:g} (tuned: {tuned_scale:g})")
     changed = drive_overrides(a)
-    if changed:
+    if changed and tuned:
         diffs.append("drive " + ", ".join(f"{k}={v}" for k, v in changed.items()))
+    diffs += overrides
     return ("this replay differs from the conditions the gains were tuned on: " + "; ".join(diffs)) if diffs else None
 
 
-def verdict_text(a, reqs, res: SimResult) -> str:
+def verdict_objective(a, rp: Replay) -> Objective:
+    """The tuner's objective on the replay's conditions, as tuning.search builds it for its verdict table."""
+    sampled = get_scenario(a.scenario, **drive_overrides(a)).settings.sampled
+    return Objective(a.controller, (a.scenario,), trajectory=a.trajectory, start=a.start,
+                     disturbance=a.disturbance, seed=a.seed or 0, requirements=rp.requirements,
+                     max_torque=rp.max_torque, disturbance_scale=a.disturbance_scale, duration=a.duration,
+                     formulation=rp.formulation or ("ode" if sampled else "reduced"), drive=drive_overrides(a),
+                     params=rp.params)
+
+
+def verdict_text(obj: Objective, gains, res: SimResult) -> str:
     """The gains against the default gains and the requirements (defaults: no worse than them), as
     tuning.search's verdict table; one 1 ms replay of each on the same conditions."""
-    sampled = get_scenario(a.scenario, **drive_overrides(a)).settings.sampled
-    obj = Objective(a.controller, (a.scenario,), trajectory=a.trajectory, start=a.start,
-                    disturbance=a.disturbance, seed=a.seed or 0, requirements=reqs,
-                    disturbance_scale=a.disturbance_scale, duration=a.duration,
-                    formulation=a.formulation or ("ode" if sampled else "reduced"), drive=drive_overrides(a))
-    gains = load_gains(a.gains, controller=a.controller).gains if a.gains else obj.default_gains
     rows = verdict_rows(obj, gains, "these gains")
     bad = sum(r["verdict"] == "violated" for r in rows)
     head = (f"verdict against the default gains (1 ms replay, {res.meta['formulation']}): "

@@ -8,6 +8,22 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
+# The tests' own JIT cache, kept between runs (git-ignored with .pytest_cache/): a run depends on nothing in
+# the user's home folder, and a warm run compiles nothing. Set before any build, so subprocesses inherit it.
+JIT_CACHE = ROOT / ".pytest_cache" / "jit"
+os.environ["DELTA_JIT_CACHE"] = str(JIT_CACHE)
+# a developer's own storage must never reach a test's subprocess
+os.environ.pop("DELTA_STORAGE", None)
+
+try:  # property-based tests: no deadline (a deadline is a timing assertion); in CI the same examples every run
+    from hypothesis import settings as _hypothesis
+
+    _hypothesis.register_profile("dev", deadline=None)
+    _hypothesis.register_profile("ci", deadline=None, derandomize=True, print_blob=True)
+    _hypothesis.load_profile("ci" if os.environ.get("CI") else "dev")
+except ImportError:  # the `test` extra installs it
+    pass
+
 
 @pytest.fixture(scope="session")
 def robot():
@@ -17,30 +33,46 @@ def robot():
 
 
 @pytest.fixture(scope="session")
-def loops():
-    """One ClosedLoop per controller, shared by the session (each builds its integrators once)."""
-    from controllers import CONTROLLERS
-    from controllers.closed_loop import ClosedLoop
-
-    return {name: ClosedLoop(name) for name in CONTROLLERS}
-
-
-@pytest.fixture(scope="session")
-def loop_for(loops):
-    """loop_for(controller, scenario) -> the ClosedLoop built for the scenario's settings (cached)."""
-    from controllers.closed_loop import ClosedLoop
-    from model.scenarios import get_scenario
+def closed_loop():
+    """closed_loop(controller, settings=None, params=None, nominal=None, **controller_options) -> a ClosedLoop
+    built once per session for those arguments (each builds its integrators on first use and keeps them); without
+    controller options, the library's own `shared_loop`, so that the tests' loops and those of the tuning jobs they
+    run in this process are the same. Tests share them: a loop's integrators hold no state between calls."""
+    from controllers.closed_loop import ClosedLoop, shared_loop
+    from model import DeltaParams
+    from model.scenarios import LoopSettings
 
     cache = {}
 
+    def get(controller, settings=None, params=None, nominal=None, **controller_options):
+        settings = (settings or LoopSettings()).resolved("reduced")
+        params = params or DeltaParams()
+        key = (controller, settings, params, nominal, tuple(sorted(controller_options.items())))
+        if key not in cache:  # kept here too: shared_loop keeps only the most recent few
+            cache[key] = (ClosedLoop(controller, settings, params=params, nominal=nominal,
+                                     controller_options=dict(controller_options)) if controller_options
+                          else shared_loop(controller, settings, params, nominal))
+        return cache[key]
+
+    return get
+
+
+@pytest.fixture(scope="session")
+def loops(closed_loop):
+    """One ClosedLoop per controller with the default settings, shared by the session."""
+    from controllers import CONTROLLERS
+
+    return {name: closed_loop(name) for name in CONTROLLERS}
+
+
+@pytest.fixture(scope="session")
+def loop_for(closed_loop):
+    """loop_for(controller, scenario) -> the ClosedLoop built for the scenario's settings (cached)."""
+    from model.scenarios import get_scenario
+
     def get(name, scenario):
         sc = scenario if hasattr(scenario, "settings") else get_scenario(scenario)
-        if sc.settings.resolved() == loops[name].settings:
-            return loops[name]
-        key = (name, sc.settings)
-        if key not in cache:
-            cache[key] = ClosedLoop(name, sc.settings)
-        return cache[key]
+        return closed_loop(name, sc.settings)
 
     return get
 
@@ -50,4 +82,5 @@ def cli_env():
     env = dict(os.environ)
     env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
     env["MPLBACKEND"] = "Agg"
+    env.pop("DELTA_STORAGE", None)
     return env

@@ -7,6 +7,7 @@ import time
 
 import numpy as np
 import pytest
+from optuna.trial import TrialState
 
 from controllers.results import convergence_time
 from tuning import search
@@ -41,17 +42,38 @@ def test_ctrl_c_stops_the_whole_fair_comparison(tmp_path, cli_env):
                           f"journal:{tmp_path / 'f.log'}", "--out", str(tmp_path / "out")], stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, text=True, env=cli_env, cwd=tmp_path)
     try:
-        deadline = time.time() + 120
-        while time.time() < deadline and not (tmp_path / "f.log").exists():
-            time.sleep(0.2)
-        time.sleep(1.0)  # inside the first search
+        # the first search's handlers are installed before its first trial: wait for a trial in the storage
+        deadline = time.time() + 240
+        while time.time() < deadline and p.poll() is None and not trials_in(tmp_path / "f.log"):
+            time.sleep(0.1)
+        assert p.poll() is None, p.communicate()[1]
         p.send_signal(signal.SIGINT)
         out, err = p.communicate(timeout=120)
     finally:
-        p.kill()
+        if p.poll() is None:
+            p.kill()
+            p.wait()
     assert p.returncode == 1, err
     assert "interrupted during pd, seed 1: stopping" in err and "== bsp" not in out
     assert "Traceback" not in err
+
+
+def trials_in(log) -> int:
+    """Trials started so far in the journal, over all its studies (0 while it does not exist); the enqueued
+    baseline waits before the search's handlers are set, so WAITING ones do not count."""
+    import optuna
+
+    from tuning.storage import open_storage
+
+    if not log.exists():
+        return 0
+    try:
+        storage = open_storage(f"journal:{log}", create=False)
+        started = (TrialState.RUNNING, TrialState.COMPLETE, TrialState.FAIL)
+        return sum(len(optuna.load_study(study_name=n, storage=storage).get_trials(deepcopy=False, states=started))
+                   for n in optuna.get_all_study_names(storage))
+    except Exception:  # a study being created
+        return 0
 
 
 def test_convergence_time_treats_nan_as_outside_the_band():
@@ -63,9 +85,12 @@ def test_convergence_time_treats_nan_as_outside_the_band():
     assert np.isnan(convergence_time(t, e))
 
 
-def test_a_reading_command_creates_no_storage(tmp_path, cli_env):
-    r = subprocess.run([sys.executable, "-m", "studies.compare", "--storage", "runs/nope.log", "--all-studies",
-                        "--controllers", "pd", "--scenarios", "1", "--duration", "0.5", "--out", "o"],
-                       capture_output=True, text=True, env=cli_env, cwd=tmp_path, timeout=300)
-    assert r.returncode == 2 and "does not exist" in r.stderr
+def test_a_reading_command_creates_no_storage(tmp_path, monkeypatch, capsys):
+    from studies import compare
+
+    monkeypatch.chdir(tmp_path)
+    rc = run_cli(compare.main, ["--storage", "runs/nope.log", "--all-studies", "--controllers", "pd", "--scenarios",
+                                "1", "--duration", "0.5", "--out", "o"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "does not exist" in err and err.count("\n") == 1, err
     assert list(tmp_path.iterdir()) == []

@@ -37,21 +37,22 @@ def test_falls_back_when_compilation_fails_and_says_so(monkeypatch, tmp_path, ca
 
 def test_parallel_workers_write_nothing_into_the_working_directory(tmp_path, cli_env):
     """CasADi puts an integrator's generated jit_tmp.c into the current directory unless the build runs in
-    the JIT folder; two workers started in one empty folder must leave it empty (and agree on the results)."""
+    the JIT folder; two workers started in one empty folder must leave it empty. CasADi writes the source
+    whether or not the object file then comes from the cache, so the tests' warm cache serves here (the one
+    cold compile is test_cache_serves_a_second_build's)."""
     import subprocess
     import sys
 
-    work, cache, out = tmp_path / "work", tmp_path / "cache", tmp_path / "out"
+    work, out = tmp_path / "work", tmp_path / "out"
     work.mkdir()
     out.mkdir()
-    env = dict(cli_env, DELTA_JIT_CACHE=str(cache))
     r = subprocess.run([sys.executable, "-m", "tuning.search", "--scenario", "1", "--controller", "pd", "--trials", "6",
                         "--workers", "2", "--seed", "1", "--storage", f"journal:{out / 'j.log'}",
-                        "--export", str(out / "g.yaml"), "--no-summary"], capture_output=True, text=True, env=env,
+                        "--export", str(out / "g.yaml"), "--no-summary"], capture_output=True, text=True, env=cli_env,
                        cwd=work, timeout=300)
     assert r.returncode == 0, r.stderr
     assert list(work.iterdir()) == []
-    assert list(cache.glob("*.o"))  # it did compile, into the cache
+    assert "interpreted" not in r.stderr, r.stderr  # compiled (or from the cache), no fallback
 
 
 def test_cache_serves_a_second_build(tmp_path, monkeypatch):

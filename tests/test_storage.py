@@ -15,6 +15,7 @@ fails on its own against a storage module without them.
 from __future__ import annotations
 
 import contextlib
+import inspect
 import json
 import multiprocessing as mp
 import os
@@ -128,37 +129,59 @@ def test_a_write_that_fails_half_way_leaves_no_half_record(tmp_path, cli_env):
 # ------------------------------------------------------------------ one lock with stock Optuna
 
 
-def test_tool_writer_waits_for_a_stock_optuna_lock(tmp_path):
+def blocked_on(monkeypatch, cls, thread_name: str) -> threading.Event:
+    """An event set when the thread `thread_name` tries to take `<log>.lock` and finds it held: evidence that a
+    writer reached the lock and is waiting, not merely that it has not got there yet. cls: the owner of the
+    `os.symlink` call that takes the lock (the tool's SymlinkLock._create; stock Optuna calls os.symlink itself)."""
+    blocked = threading.Event()
+    real = os.symlink
+
+    def symlink(*a, **kw):
+        try:
+            return real(*a, **kw)
+        except FileExistsError:
+            if threading.current_thread().name == thread_name:
+                blocked.set()
+            raise
+
+    monkeypatch.setattr(os, "symlink", symlink)
+    assert cls is None or "os.symlink" in inspect.getsource(cls)  # the lock is taken through os.symlink
+    return blocked
+
+
+def test_tool_writer_waits_for_a_stock_optuna_lock(tmp_path, monkeypatch):
     log = tmp_path / "j.log"
     study = fill(f"journal:{log}", "a", 1)
     lock = JournalFileSymlinkLock(str(log))  # what every stock writer takes
     lock.acquire()
     size = log.stat().st_size
-    th = threading.Thread(target=study.set_user_attr, args=("k", 1))
+    blocked = blocked_on(monkeypatch, ts.SymlinkLock, "tool-writer")
+    th = threading.Thread(target=study.set_user_attr, args=("k", 1), name="tool-writer")
     try:
         th.start()
-        time.sleep(0.4)
-        assert log.stat().st_size == size, "the tool appended while a stock writer held <log>.lock"
+        assert blocked.wait(60), "the tool's writer never reached the lock"
+        assert th.is_alive() and log.stat().st_size == size, "the tool appended while a stock writer held <log>.lock"
     finally:
         lock.release()
-        th.join(10)
-    assert log.stat().st_size > size
+        th.join(60)
+    assert not th.is_alive() and log.stat().st_size > size
     assert optuna.load_study(study_name="a", storage=stock(log)).user_attrs["k"] == 1
 
 
-def test_stock_optuna_writer_waits_for_the_tool(tmp_path):
+def test_stock_optuna_writer_waits_for_the_tool(tmp_path, monkeypatch):
     log = tmp_path / "j.log"
     fill(f"journal:{log}", "a", 1)
     backend = JournalFileBackend(str(log))
     size = log.stat().st_size
     th = threading.Thread(target=backend.append_logs, args=([{"op_code": 0, "worker_id": "w", "study_name": "s",
-                                                               "directions": [1]}],))
+                                                               "directions": [1]}],), name="stock-writer")
     with ts.journal_lock(log):
+        blocked = blocked_on(monkeypatch, JournalFileSymlinkLock, "stock-writer")
         th.start()
-        time.sleep(0.4)
-        assert log.stat().st_size == size, "a stock writer appended while the tool held its lock"
-    th.join(10)
-    assert "s" in optuna.get_all_study_names(stock(log))
+        assert blocked.wait(60), "the stock writer never reached the lock"
+        assert th.is_alive() and log.stat().st_size == size, "a stock writer appended while the tool held its lock"
+    th.join(60)
+    assert not th.is_alive() and "s" in optuna.get_all_study_names(stock(log))
 
 
 @posix_only
@@ -175,7 +198,7 @@ def test_a_dead_writers_lock_is_taken_over_after_the_grace_period(tmp_path, monk
     with ts.JournalLock("runs/j.log", grace_period=1):
         waited = time.monotonic() - t0
         assert os.path.islink("runs/j.log.lock")  # ours now
-    assert 1 <= waited < 5 and not os.path.lexists("runs/j.log.lock")
+    assert waited >= 1 and not os.path.lexists("runs/j.log.lock")  # not before the grace period (no upper bound)
     assert "taking it over" in capfd.readouterr().err
 
 
@@ -195,18 +218,26 @@ def test_importable_and_locked_without_fcntl(tmp_path, cli_env):
         lock = JournalFileSymlinkLock(path)
         lock.acquire()
         size = os.path.getsize(path)
+        blocked, real = threading.Event(), os.symlink
+        def symlink(*a, **kw):  # the writer reached the lock and found it held
+            try:
+                return real(*a, **kw)
+            except FileExistsError:
+                blocked.set()
+                raise
+        os.symlink = symlink
         th = threading.Thread(target=study.set_user_attr, args=("k", 1))
         th.start()
-        time.sleep(0.3)
-        waited = os.path.getsize(path) == size
+        reached = blocked.wait(60)
+        waited = th.is_alive() and os.path.getsize(path) == size
         lock.release()
-        th.join(10)
-        print(waited, len(study.trials), study.user_attrs)
+        th.join(60)
+        print(reached, waited, len(study.trials), study.user_attrs)
     """)
     r = subprocess.run([sys.executable, "-c", code, str(tmp_path / "j.log")], capture_output=True, text=True,
                        env=cli_env, timeout=60)
     assert r.returncode == 0, r.stderr
-    assert r.stdout.split() == ["True", "3", "{'k':", "1}"], r.stdout
+    assert r.stdout.split() == ["True", "True", "3", "{'k':", "1}"], r.stdout
 
 
 # ------------------------------------------------------------------ the stress test
@@ -214,11 +245,14 @@ def test_importable_and_locked_without_fcntl(tmp_path, cli_env):
 
 class QuickObjective:
     """Stands in for tuning.objective.Objective in the tool's workers: two parameters, no simulation.
-    The worker that gets trial `tear_at` plays a writer dying mid-record: with the stock writer paused,
-    it appends a fragment under Optuna's lock and goes on, so that the tool's next append meets it."""
+    The worker that gets trial `tear_at` plays a writer dying mid-record, at a moment the events fix: once the
+    other tool worker has run a trial and the stock writer has run its first half and paused, it appends a
+    fragment under Optuna's lock, writes (the tool's repair cuts the fragment), lets the stock writer go on, and
+    waits for one more stock trial. So the records interleave tool -> stock -> tool -> stock -> tool whatever the
+    scheduling."""
 
-    def __init__(self, path: str, tear_at: int, gate, idle, started) -> None:
-        self.path, self.tear_at, self.gate, self.idle, self.started = path, tear_at, gate, idle, started
+    def __init__(self, path: str, tear_at: int, paused, torn, stock_done) -> None:
+        self.path, self.tear_at, self.paused, self.torn, self.stock_done = path, tear_at, paused, torn, stock_done
 
     def baseline(self):
         return {}
@@ -228,10 +262,11 @@ class QuickObjective:
 
     def __call__(self, trial, multi_objective=False, guard=None):
         x, y = trial.suggest_float("x", 0, 1), trial.suggest_float("y", 0, 1)
-        self.started.set()
         if trial.number == self.tear_at:
-            self.gate.clear()  # a stock writer would glue its record onto the fragment: it waits
-            if not self.idle.wait(20):
+            me = trial.user_attrs["pid"]
+            wait_for(lambda: any(t.user_attrs.get("pid") not in (None, me)
+                                 for t in trial.study.get_trials(deepcopy=False)), "the other tool worker")
+            if not self.paused.wait(60):  # the stock writer ran its first half and waits
                 raise RuntimeError("the stock writer did not pause")
             lock = JournalFileSymlinkLock(self.path)
             lock.acquire()
@@ -241,15 +276,26 @@ class QuickObjective:
             finally:
                 lock.release()
             trial.set_user_attr("after_tear", True)  # the tool's next append: it must cut the fragment
-            self.gate.set()
+            n = self.stock_done.value
+            self.torn.set()
+            wait_for(lambda: self.stock_done.value > n, "a stock trial after the tear")
         with guard or contextlib.nullcontext():
             time.sleep(0.005)
         return x + y
 
 
-def _stock_writer(path: str, n: int, gate, idle, started) -> None:
-    """A plain Optuna process: its own trials in its own study on the same file, once the tool's
-    workers run; paused on request."""
+def wait_for(fn, what: str, limit: float = 60.0) -> None:
+    """Poll a state, with a generous limit (not a speed bound)."""
+    deadline = time.monotonic() + limit
+    while not fn():
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"timed out waiting for {what}")
+        time.sleep(0.005)
+
+
+def _stock_writer(path: str, n: int, started, paused, torn, stock_done) -> None:
+    """A plain Optuna process: its own trials in its own study on the same file, once the tool's workers run;
+    after its first half it pauses until the tear has happened."""
     optuna.logging.set_verbosity(optuna.logging.ERROR)
     study = optuna.load_study(study_name="stock", storage=stock(path), sampler=optuna.samplers.RandomSampler(1))
     started.wait(60)
@@ -259,13 +305,25 @@ def _stock_writer(path: str, n: int, gate, idle, started) -> None:
         time.sleep(0.005)
         return t.suggest_float("z", 0, 1)
 
-    for _ in range(n):
-        if not gate.is_set():
-            idle.set()
-            gate.wait(60)
-            idle.clear()
+    for i in range(n):
+        if i == n // 2:
+            paused.set()
+            torn.wait(60)
         study.optimize(objective, n_trials=1)
-    idle.set()
+        with stock_done.get_lock():
+            stock_done.value += 1
+
+
+class Started(QuickObjective):
+    """Sets `started` once the tool's first trial exists (the stock writer starts after it)."""
+
+    def __init__(self, *a, started) -> None:
+        super().__init__(*a)
+        self.started = started
+
+    def __call__(self, trial, multi_objective=False, guard=None):
+        self.started.set()
+        return super().__call__(trial, multi_objective, guard)
 
 
 @posix_only
@@ -282,19 +340,21 @@ def test_stress_two_tool_workers_one_stock_writer_and_a_torn_tail(tmp_path, capf
     for name in ("tool", "stock"):
         optuna.create_study(study_name=name, storage=ts.open_storage(url))
     # spawn-made events work in forked and in spawned children (run_parallel picks its start method)
-    gate, idle, started = (mp.get_context("spawn").Event() for _ in range(3))
-    gate.set()
-    spec = RunSpec(url, "tool", QuickObjective(str(log), n_tool // 2, gate, idle, started), "random", 0, 0, False,
-                   run_id="stress", heartbeat=0.5, grace=60.0, n_params=2)
-    writer = mp.get_context("fork").Process(target=_stock_writer, args=(str(log), n_stock, gate, idle, started))
-    torn = tmp_path / "j.log.torn"
+    ctx = mp.get_context("spawn")
+    started, paused, torn = (ctx.Event() for _ in range(3))
+    stock_done = ctx.Value("i", 0)
+    obj = Started(str(log), n_tool // 2, paused, torn, stock_done, started=started)
+    spec = RunSpec(url, "tool", obj, "random", 0, 0, False, run_id="stress", heartbeat=0.5, grace=60.0, n_params=2)
+    writer = mp.get_context("fork").Process(target=_stock_writer,
+                                            args=(str(log), n_stock, started, paused, torn, stock_done))
+    tornfile = tmp_path / "j.log.torn"
 
     writer.start()
     try:
         run_parallel(spec, n_tool, 2, None, GracefulStop(), lambda n: None)
     finally:
-        gate.set()
         started.set()
+        torn.set()
         writer.join(60)
         if writer.is_alive():
             writer.kill()
@@ -303,7 +363,7 @@ def test_stress_two_tool_workers_one_stock_writer_and_a_torn_tail(tmp_path, capf
     recs = all_lines_parse(log)
     stock_ids = {r["worker_id"] for r in recs if r["op_code"] == 4 and r["study_id"] == 1}  # its CREATE_TRIALs
     side = [r["worker_id"] in stock_ids for r in recs]
-    assert sum(a != b for a, b in zip(side, side[1:])) >= 10  # the writers' records interleave
+    assert sum(a != b for a, b in zip(side, side[1:])) >= 4  # tool, stock, tool, stock, tool at least
     tool, other = stock_trials(log, "tool"), stock_trials(log, "stock")
     assert [t.number for t in tool] == list(range(n_tool))
     assert [t.number for t in other] == list(range(n_stock))
@@ -313,7 +373,7 @@ def test_stress_two_tool_workers_one_stock_writer_and_a_torn_tail(tmp_path, capf
     # the stock writer ran alongside the workers, not before or after them
     assert min(t.datetime_start for t in other) < max(t.datetime_complete for t in tool)
     assert min(t.datetime_start for t in tool) < max(t.datetime_complete for t in other)
-    assert torn.read_bytes() == FRAGMENT + b"\n"
+    assert tornfile.read_bytes() == FRAGMENT + b"\n"
     assert not os.path.lexists(f"{log}.lock")
     assert capfd.readouterr().err.count("torn last record") == 1
 

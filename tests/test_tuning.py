@@ -1,7 +1,6 @@
 import signal
 import subprocess
 import sys
-import threading
 import time
 
 import numpy as np
@@ -13,7 +12,9 @@ from optuna.trial import TrialState
 from controllers import CONTROLLERS, BSMCGains, PDGains
 from controllers.closed_loop import ClosedLoop, SimulationError
 from studies.baselines.scipy_delta import NumpyDelta
+from tuning.cli import run_cli as cli_main
 from tuning.gains_io import GainsFile, GainsFileError, load_gains
+from tuning.objective import Objective
 from tuning.search import main
 from tuning.space import SPACES, check_defaults_inside
 from tuning.storage import open_storage
@@ -103,12 +104,24 @@ def test_failing_simulation_does_not_stop_the_study(tmp_path, monkeypatch):
     assert len(failed) == 3 and all("injected" in t.user_attrs["fail_reason"] for t in failed)
 
 
-@pytest.mark.parametrize("sampler", ["tpe", "cmaes", "random", "nsga2"])
-def test_every_sampler_runs(tmp_path, sampler):
+SAMPLER_CLASSES = {"tpe": optuna.samplers.TPESampler, "cmaes": optuna.samplers.CmaEsSampler,
+                   "random": optuna.samplers.RandomSampler, "nsga2": optuna.samplers.NSGAIISampler}
+
+
+@pytest.mark.parametrize("sampler", list(SAMPLER_CLASSES))
+def test_every_sampler_runs(tmp_path, monkeypatch, sampler):
+    """The study records the sampler asked for, and that is the sampler its trials were drawn with."""
+    import tuning.workers as workers
+
+    used = []
+    real = workers.make_sampler
+    monkeypatch.setattr(workers, "make_sampler", lambda *a, **kw: used.append(real(*a, **kw)) or used[-1])
     url = journal(tmp_path)
     assert main(["--scenario", "1", "--controller", "bsp", "--trials", "5", "--sampler", sampler, "--seed", "0",
                  "--storage", url, "--study", sampler, "--export", str(tmp_path / "g.yaml"), "--no-summary"]) == 0
-    assert len(trials_of(url, sampler)) == 5
+    study = optuna.load_study(study_name=sampler, storage=open_storage(url))
+    assert len(study.trials) == 5 and study.user_attrs["sampler"] == sampler
+    assert used and all(type(s) is SAMPLER_CLASSES[sampler] for s in used), used
 
 
 def test_two_scenarios_sum_and_multi_objective(tmp_path, capsys):
@@ -140,6 +153,14 @@ def run_cli(args, env, cwd, **kw):
                           env=env, cwd=cwd, timeout=300, **kw)
 
 
+def cli(args) -> int:
+    """tuning.search as `python -m tuning.search` runs it, in this process: the exit code, argparse's included."""
+    try:
+        return cli_main(main, args)
+    except SystemExit as exc:
+        return int(exc.code)
+
+
 @pytest.mark.parametrize(
     "args, needle",
     [
@@ -157,10 +178,20 @@ def run_cli(args, env, cwd, **kw):
         (["--scenario", "2", "--storage", "redis://x"], "unsupported"),
     ],
 )
-def test_bad_input_exits_2_and_creates_nothing(tmp_path, cli_env, args, needle):
-    r = run_cli(args, cli_env, tmp_path)
+def test_bad_input_exits_2_and_creates_nothing(tmp_path, monkeypatch, capsys, args, needle):
+    monkeypatch.chdir(tmp_path)
+    assert cli(args) == 2
+    err = capsys.readouterr().err
+    assert needle in err and "Traceback" not in err
+    assert err.count("\n") == 1 or err.startswith("usage:"), err  # one line (argparse adds its usage line)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_bad_input_through_python_m_exits_2_and_creates_nothing(tmp_path, cli_env):
+    """The `python -m tuning.search` path itself, once."""
+    r = run_cli(["--scenario", "99"], cli_env, tmp_path)
     assert r.returncode == 2, r.stdout + r.stderr
-    assert needle in r.stderr and "Traceback" not in r.stderr
+    assert r.stderr.count("\n") == 1 and "scenario 99 does not exist" in r.stderr
     assert list(tmp_path.iterdir()) == []
 
 
@@ -202,96 +233,94 @@ def test_sigint_leaves_a_clean_study_and_rerun_continues(tmp_path, cli_env):
     assert len(trials_of(url, "sig")) == n1 + 3
 
 
-class Lines:
-    """The lines a pipe delivers, each with its arrival time, read by a thread (no pipe fills up)."""
-
-    def __init__(self, pipe):
-        self.lines, self.cond = [], threading.Condition()
-        threading.Thread(target=self._read, args=(pipe,), daemon=True).start()
-
-    def _read(self, pipe):
-        for line in pipe:
-            with self.cond:
-                self.lines.append((time.time(), line))
-                self.cond.notify_all()
-        with self.cond:
-            self.lines.append((time.time(), None))  # end of the stream
-            self.cond.notify_all()
-
-    def wait_for(self, needle, timeout):
-        """The arrival time of the first line containing needle; None on timeout or at the stream's end."""
-        def found():
-            hit = next(((t, line) for t, line in self.lines if line is None or needle in line), None)
-            return hit and (hit[0] if hit[1] is not None else "ended")
-
-        with self.cond:
-            hit = self.cond.wait_for(found, timeout)
-        return hit if isinstance(hit, float) else None
-
-    def text(self):
-        with self.cond:
-            return "".join(line for _, line in self.lines if line is not None)
+@pytest.fixture
+def keep_signal_handlers():
+    """tuning.search.main keeps its Ctrl-C handlers when it returns (a CLI ends there); a test in this process
+    puts pytest's back."""
+    before = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    yield
+    for sig, handler in before.items():
+        signal.signal(sig, handler)
 
 
-def wait_until(fn, timeout, what):
-    """Poll a state (not a fixed sleep) until fn() is truthy; returns its value."""
-    deadline = time.time() + timeout
-    while time.time() < deadline:
-        try:
-            v = fn()
-        except Exception:  # the journal does not exist yet, or holds no study yet
-            v = None
-        if v:
-            return v
-        time.sleep(0.02)
-    pytest.fail(f"timed out waiting for {what}")
+def signal_at_draws(monkeypatch, plan: dict[int, int]):
+    """Raise signal plan[n] in this process at the start of the n-th tracked run of a trial (1-based, counted
+    over the whole command), inside the simulation guard: the Ctrl-C lands at a known draw."""
+    real = Objective._run
+    calls = [0]
+
+    def run(self, *a, **kw):
+        calls[0] += 1
+        if calls[0] in plan:
+            signal.raise_signal(plan[calls[0]])
+        return real(self, *a, **kw)
+
+    monkeypatch.setattr(Objective, "_run", run)
+    return calls
 
 
-def test_double_sigint_aborts_the_running_trial(tmp_path, cli_env):
-    # A long trial: scenario 4 (1 kHz sampled loop) over 16 robust draws, ~0.1 s per 10-s draw, ~1.8 s in all.
-    # The baseline before trial 0 runs the same 16 draws with dense output (and builds the loop): about twice
-    # a trial's wall time, measured here from the log line before it to trial 0's start.
+ROBUST_ARGS = ["--scenario", "1", "--controller", "pd", "--robust", "8", "--seed", "0", "--trials", "100000",
+               "--no-summary"]
+
+
+def test_a_second_ctrl_c_aborts_the_running_trial_inside_a_draw(tmp_path, monkeypatch, capsys, keep_signal_handlers):
+    """First Ctrl-C in trial 0's 3rd draw: stop after it. Second in its 6th: abort it there. Trial 0 (8 draws, the
+    baseline) is marked FAIL having completed 5 draws, nothing runs after it, nothing is exported, exit 1."""
     url = journal(tmp_path)
-    args = ["--scenario", "4", "--controller", "bsmc", "--robust", "16", "--seed", "0", "--trials", "100000",
-            "--storage", url, "--study", "abort", "--export", str(tmp_path / "a.yaml"), "--no-summary"]
-    env = {**cli_env, "PYTHONUNBUFFERED": "1"}
+    signal_at_draws(monkeypatch, {3: signal.SIGINT, 6: signal.SIGINT})
+    rc = main([*ROBUST_ARGS, "--storage", url, "--study", "abort", "--export", str(tmp_path / "a.yaml")])
+    err = capsys.readouterr().err
+    assert rc == 1 and "stopping after the running trial" in err and "aborted" in err, err
+    ts = trials_of(url, "abort")
+    assert [t.state for t in ts] == [TrialState.FAIL]  # nothing ran after the abort
+    assert ts[0].user_attrs["draws"] == 8 and ts[0].user_attrs["draws_completed"] == 5  # inside a draw, not after
+    assert not (tmp_path / "a.yaml").exists()  # no complete trial: nothing to export
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_one_ctrl_c_or_sigterm_stops_after_the_running_trial(tmp_path, monkeypatch, capsys, keep_signal_handlers,
+                                                            sig):
+    """A signal in the 4th draw of trial 2: trial 2 runs its 8 draws to the end, no trial 3 starts, the best so far
+    is exported, exit 1 (interrupted)."""
+    url = journal(tmp_path)
+    calls = signal_at_draws(monkeypatch, {2 * 8 + 4: sig})
+    rc = main([*ROBUST_ARGS, "--storage", url, "--study", "stop", "--export", str(tmp_path / "s.yaml")])
+    err = capsys.readouterr().err
+    assert rc == 1 and "stopping after the running trial" in err and "stopped on request" in err, err
+    ts = trials_of(url, "stop")
+    assert [t.state for t in ts] == [TrialState.COMPLETE] * 3 and calls[0] == 3 * 8
+    assert load_gains(tmp_path / "s.yaml").tuned["trials_complete"] == 3
+
+
+def test_sigterm_from_outside_stops_after_the_running_trial(tmp_path, cli_env):
+    """The real signal from another process: every trial ends COMPLETE (the running one was finished, not aborted),
+    none is left RUNNING, the best so far is exported, exit 1."""
+    url = journal(tmp_path)
+    args = ["--scenario", "1", "--controller", "pd", "--trials", "100000", "--storage", url, "--study", "term",
+            "--export", str(tmp_path / "t.yaml"), "--no-summary"]
     p = subprocess.Popen([sys.executable, "-m", "tuning.search", *args], stdout=subprocess.PIPE,
-                         stderr=subprocess.PIPE, text=True, env=env, cwd=tmp_path)
-    out, err = Lines(p.stdout), Lines(p.stderr)
+                         stderr=subprocess.PIPE, text=True, env=cli_env, cwd=tmp_path)
     try:
-        t_log = out.wait_for("study 'abort'", 120)  # printed just before the baseline runs
-        assert t_log is not None, err.text()
-
-        def trial0_simulating():
-            ts = trials_of(url, "abort")
-            return ts and ts[0].state == TrialState.RUNNING and "heartbeat" in ts[0].user_attrs and ts[0]
-
-        t0 = wait_until(trial0_simulating, 120, "trial 0 to start").datetime_start.timestamp()
-        baseline_wall = t0 - t_log  # s, >= one trial's simulations
-        p.send_signal(signal.SIGINT)
-        assert err.wait_for("stopping after the running trial", 30) is not None, err.text()
-        assert trials_of(url, "abort")[0].state == TrialState.RUNNING, "trial 0 ended before the second Ctrl-C"
-        t_second = time.time()
-        p.send_signal(signal.SIGINT)
-        p.wait(timeout=120)
-        t_exit = time.time()
+        deadline = time.time() + 240
+        while time.time() < deadline and p.poll() is None:  # the handlers are set before the first trial
+            try:
+                if len(trials_of(url, "term")) >= 3:
+                    break
+            except Exception:  # no journal or no study yet
+                pass
+            time.sleep(0.1)
+        assert p.poll() is None, p.communicate()[1]
+        p.send_signal(signal.SIGTERM)
+        out, err = p.communicate(timeout=240)
     finally:
         if p.poll() is None:
             p.kill()
             p.wait()
-    stderr = err.text()
-    assert p.returncode == 1 and "Traceback" not in stderr, stderr
-    assert "aborted" in stderr, stderr
-    ts = trials_of(url, "abort")
-    assert len(ts) == 1, [t.state for t in ts]  # nothing ran after the abort
-    assert ts[0].state == TrialState.FAIL, ts[0].state
-    # Aborted within a draw, not after the 16 draws a trial takes (the dense baseline takes about twice that).
-    # Timed from the second Ctrl-C, not from the trial's start: on a loaded machine the first Ctrl-C's line
-    # can take seconds to appear, and that wait is not the abort's latency.
-    latency = ts[0].datetime_complete.timestamp() - t_second
-    assert latency < 0.25 * baseline_wall, (latency, baseline_wall)
-    assert t_exit - t_second < 0.25 * baseline_wall + 1.0, (t_exit - t_second, baseline_wall)
-    assert not (tmp_path / "a.yaml").exists()  # no complete trial: nothing to export
+    assert p.returncode == 1 and "Traceback" not in err, err
+    assert "stopping after the running trial" in err and "stopped on request" in err, err
+    ts = trials_of(url, "term")
+    assert len(ts) >= 3 and all(t.state == TrialState.COMPLETE for t in ts), [t.state for t in ts]
+    assert load_gains(tmp_path / "t.yaml").tuned["trials_complete"] == len(ts)
 
 
 def test_gains_yaml_feeds_simulate(tmp_path, cli_env, loops):

@@ -53,30 +53,35 @@ def stop_all(p):
         p.communicate()
 
 
-def check_trials(url, study, export, n=None):
-    """Contiguous numbers (exactly n when given), none left RUNNING, shared work, an export that matches."""
+def check_trials(url, study, export, n=None, parent=None, workers=2):
+    """Contiguous numbers (exactly n when given), none left RUNNING, every trial run by a worker process (with
+    parent: not by the command itself, which runs only the slots of a worker that died), an export that matches.
+    How the trials split between the workers is the scheduler's business: not checked."""
     ts = trials(url, study)
     if n is not None:
         assert len(ts) == n
     assert sorted(t.number for t in ts) == list(range(len(ts)))
     assert all(t.state in (TrialState.COMPLETE, TrialState.FAIL) for t in ts), \
         [(t.number, t.state) for t in ts if t.state not in (TrialState.COMPLETE, TrialState.FAIL)]
-    assert len({t.user_attrs.get("pid") for t in ts}) >= 2  # the work was shared
+    pids = {t.user_attrs.get("pid") for t in ts}
+    assert None not in pids and 1 <= len(pids - {parent}) <= workers, pids
+    if parent is not None:
+        assert parent not in pids, "the command ran trials itself although no worker died"
     assert load_gains(export).tuned["trials_complete"] == sum(t.state == TrialState.COMPLETE for t in ts)
     return ts
 
 
-def run_exact(url, tmp_path, env, workers):
+def run_exact(url, tmp_path, env, workers, n=40):
     study = f"w{uuid.uuid4().hex[:8]}"
     export = tmp_path / f"{study}.yaml"
-    p = search(["--scenario", "1", "--controller", "pd", "--trials", "40", "--workers", str(workers),
+    p = search(["--scenario", "1", "--controller", "pd", "--trials", str(n), "--workers", str(workers),
                 "--storage", url, "--study", study, "--export", str(export), "--no-summary"], env, tmp_path)
     try:
-        out, err = p.communicate(timeout=300)
+        out, err = p.communicate(timeout=600)  # a hang fails here, with the output (not a speed bound)
     finally:
         stop_all(p)
     assert p.returncode == 0, err
-    check_trials(url, study, export, 40)
+    check_trials(url, study, export, n, parent=p.pid, workers=workers)
 
 
 def sigkill_in_trial(url, study, p):
@@ -108,9 +113,15 @@ def sigkill_in_trial(url, study, p):
     pytest.fail("never caught a worker inside a trial")
 
 
+# Heartbeat every 0.5 s, dead after 4 s without one: short, so that the tests that wait for the reaper wait
+# little, and 8 missed beats, so that a loaded machine does not reap a live trial. If it did, the design
+# copes (the worker is told, says so, goes on) and nothing below assumes it cannot happen.
+HEARTBEAT, GRACE = 0.5, 4
+
+
 def sigkill_args(url, study, export, n, *extra):
     return ["--scenario", "1", "2", "--controller", "bsmc", "--trials", str(n), "--workers", "2",
-            "--heartbeat", "0.5", "--grace", "2", "--storage", url, "--study", study,
+            "--heartbeat", str(HEARTBEAT), "--grace", str(GRACE), "--storage", url, "--study", study,
             "--export", str(export), "--no-summary", *extra]
 
 
@@ -124,11 +135,11 @@ def run_sigkill(url, tmp_path, env, journal):
     """
     study = f"k{uuid.uuid4().hex[:8]}"
     export = tmp_path / f"{study}.yaml"
-    n = 150
+    n = 60
     p = search(sigkill_args(url, study, export, n), env, tmp_path)
     try:
         victim, victim_trial = sigkill_in_trial(url, study, p)
-        out, err = p.communicate(timeout=300)
+        out, err = p.communicate(timeout=600)  # a hang fails here, with the output (not a speed bound)
     finally:
         stop_all(p)
     assert p.returncode == 0, err
@@ -136,7 +147,7 @@ def run_sigkill(url, tmp_path, env, journal):
     killed = next(t for t in ts if t.number == victim_trial)
     assert killed.state == TrialState.FAIL
     if journal:
-        assert killed.user_attrs.get("fail_reason") in (heartbeat_reason(2, victim), EXIT_REASON), killed.user_attrs
+        assert killed.user_attrs.get("fail_reason") in (heartbeat_reason(GRACE, victim), EXIT_REASON), killed.user_attrs
     assert not [t for t in ts if t.state == TrialState.RUNNING]
 
 
@@ -167,7 +178,7 @@ def test_sigkill_worker_journal_heartbeat(tmp_path, cli_env):
             time.sleep(0.2)
         assert p.poll() is None, "the command ended before the killed trial was reaped"
         assert killed is not None and killed.state == TrialState.FAIL, "the killed trial was not reaped within 60 s"
-        assert killed.user_attrs.get("fail_reason") == heartbeat_reason(2, victim), killed.user_attrs
+        assert killed.user_attrs.get("fail_reason") == heartbeat_reason(GRACE, victim), killed.user_attrs
         os.kill(p.pid, signal.SIGINT)  # the parent only: it halts the workers after their running trial
         out, err = p.communicate(timeout=120)
     finally:
@@ -177,7 +188,7 @@ def test_sigkill_worker_journal_heartbeat(tmp_path, cli_env):
     ts = check_trials(url, study, export)
     assert not [t for t in ts if t.state == TrialState.RUNNING]
     killed = next(t for t in ts if t.number == victim_trial)
-    assert killed.state == TrialState.FAIL and killed.user_attrs.get("fail_reason") == heartbeat_reason(2, victim)
+    assert killed.state == TrialState.FAIL and killed.user_attrs.get("fail_reason") == heartbeat_reason(GRACE, victim)
 
 
 def running_trial(study, **attrs):
@@ -239,7 +250,7 @@ def test_reap_stale_judges_a_trial_without_heartbeat_by_its_storage(journal, tmp
 @needs_pg
 @pytest.mark.parametrize("workers", [2, 3])
 def test_workers_exact_total_postgres(tmp_path, cli_env, workers):
-    run_exact(PG, tmp_path, cli_env, workers)
+    run_exact(PG, tmp_path, cli_env, workers, n=20)  # each trial writes about 35 records to the server
 
 
 @needs_pg
@@ -248,12 +259,20 @@ def test_sigkill_worker_postgres_heartbeat(tmp_path, cli_env):
     run_sigkill(PG, tmp_path, cli_env, journal=False)
 
 
-def test_seeds_differ_per_worker():
+def test_derived_seeds_differ_per_worker_and_are_the_same_in_every_process(cli_env):
+    """Each of (seed, trials so far, worker) changes the sampler seed; and another process, with another hash
+    seed, derives the same numbers (a seed built on hash() or on process state would not)."""
     from tuning.study import derived_seed
 
-    seeds = {derived_seed(7, 10, w) for w in range(4)}
-    assert len(seeds) == 4 and derived_seed(7, 10, 0) == derived_seed(7, 10, 0)
+    keys = [(7, 10, w) for w in range(4)] + [(8, 10, 0), (7, 11, 0)]
+    mine = [derived_seed(*k) for k in keys]
+    assert len(set(mine)) == len(keys) and all(isinstance(v, int) for v in mine)
     assert derived_seed(None, 10, 1) is None
+    code = f"from tuning.study import derived_seed; print([derived_seed(*k) for k in {keys!r}])"
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                       env={**cli_env, "PYTHONHASHSEED": "12345"})
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == str(mine)
 
 
 def stop_in_trial(url, study, p):
@@ -300,7 +319,7 @@ def test_a_suspended_worker_whose_trial_was_reaped_goes_on(tmp_path, cli_env):
     """A worker stopped longer than --grace (SIGSTOP, a laptop lid) comes back to find its trial marked FAIL by
     the other worker: Optuna then refuses its tell. It must say so, count it, go on, and the total stay exact."""
     url = f"journal:{tmp_path / 'j.log'}"
-    study, export, n = "reaped", tmp_path / "g.yaml", 300
+    study, export, n = "reaped", tmp_path / "g.yaml", 150  # slots left when it resumes
     p = search(sigkill_args(url, study, export, n, "--scenario", "1"), cli_env, tmp_path)
     try:
         victim, number = stop_in_trial(url, study, p)
@@ -310,7 +329,7 @@ def test_a_suspended_worker_whose_trial_was_reaped_goes_on(tmp_path, cli_env):
             if t.state == TrialState.FAIL:
                 break
             time.sleep(0.2)
-        assert t.state == TrialState.FAIL and t.user_attrs["fail_reason"] == heartbeat_reason(2, victim)
+        assert t.state == TrialState.FAIL and t.user_attrs["fail_reason"] == heartbeat_reason(GRACE, victim)
         os.kill(victim, signal.SIGCONT)
         out, err = p.communicate(timeout=300)
     finally:

@@ -17,8 +17,9 @@ from typing import Any
 import numpy as np
 
 from controllers import Gains, get_controller
-from controllers.closed_loop import TRACK_DT, ClosedLoop, SimulationError
+from controllers.closed_loop import TRACK_DT, ClosedLoop, SimulationError, shared_loop
 from controllers.results import SimResult, tracking
+from model import DeltaParams
 from model.dae import FORMULATIONS
 from model.errors import InputError
 from model.scenarios import LoopSettings, Scenario, get_scenario
@@ -87,8 +88,10 @@ class Objective:
     robust: int = 0  # K > 0: score each scenario over K random draws (tuning.robust), the same for every trial
     robust_cvar: float | None = None  # alpha: CVaR of the K draws instead of their mean
     robust_seed: int = 0
+    params: DeltaParams | None = None  # the plant (the paper's when None); the controller's model is the plant's
     _loops: dict[LoopSettings, ClosedLoop] = field(default_factory=dict, init=False, repr=False)
     _baseline: dict[str, Any] | None = field(default=None, init=False, repr=False)
+    draws_completed: int = field(default=0, init=False, repr=False, compare=False)  # of the running evaluation
 
     def __post_init__(self) -> None:
         get_controller(self.controller)
@@ -123,10 +126,10 @@ class Objective:
     # ---------------------------------------------------------------- setup
     def loop(self, sc: Scenario) -> ClosedLoop:
         """The loop for the scenario's settings (sampling, soft start) with the study's formulation and
-        trajectory: one per distinct settings, built on first use."""
+        trajectory: one per distinct settings, built on first use (or reused from this thread's earlier jobs)."""
         settings = sc.settings.replace(formulation=self.formulation, trajectory=self.trajectory)
         if settings not in self._loops:
-            self._loops[settings] = ClosedLoop(self.controller, settings)
+            self._loops[settings] = shared_loop(self.controller, settings, self.params)
         return self._loops[settings]
 
     def prepare(self) -> None:
@@ -217,6 +220,7 @@ class Objective:
     def evaluate(self, gains: Gains) -> Evaluation:
         per, cost, eff, tau0, cons, convs, rmss = {}, {}, {}, {}, {}, {}, {}
         dense = self.needs_dense
+        self.draws_completed = 0  # runs finished so far in this evaluation (where an abort landed)
         for s in self.scenarios:
             terms, cs, es = [], [], []
             worst: dict[str, np.ndarray] = {}
@@ -226,6 +230,7 @@ class Objective:
                     r = self._run(gains, sc, tuner_bound("peak", bnd["peak"]), dense)
                 except SimulationError as exc:
                     raise TrialFailed(str(exc)) from None
+                self.draws_completed += 1
                 c = r.cost(self.cost)
                 e = float(np.sum(r.effort))
                 if not (math.isfinite(c) and math.isfinite(e)):
@@ -271,7 +276,16 @@ class Objective:
         except TrialFailed as exc:
             trial.set_user_attr("fail_reason", str(exc))
             raise
+        except KeyboardInterrupt:  # aborted (a second Ctrl-C): record how far the trial got, outside the runs
+            trial.set_user_attr("draws_completed", self.draws_completed)
+            trial.set_user_attr("draws", self.n_draws)
+            raise
         return self.record(trial, ev, multi_objective)
+
+    @property
+    def n_draws(self) -> int:
+        """The runs one evaluation makes: one per scenario, or K per scenario with robust draws."""
+        return len(self.scenarios) * max(1, self.robust)
 
     def record(self, trial: Any, ev: Evaluation, multi_objective: bool = False) -> float | list[float]:
         for key, v in ev.constraints.items():
