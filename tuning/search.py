@@ -181,22 +181,45 @@ class SearchResult:
 
 
 def _open_or_create(cfg: SearchConfig, obj: Objective, name: str) -> tuple[optuna.Study, int]:
+    """The study and the trials it held before this command; a new one gets its baseline trial and config.
+
+    Safe for two commands starting on one new study at once. Creating a name is the one atomic step both
+    storages give (the journal: the first CREATE_STUDY record in the file wins; an RDB: the unique study
+    name), so only the command whose create_study succeeds enqueues the baseline; the other gets
+    DuplicatedStudyError and loads the study. The creator records the config after the baseline: a study
+    with its config has its baseline, and one without a config holding at most one WAITING trial may be
+    being created this instant, so it gets --grace s to record its config before the check (a study from
+    elsewhere, which has none, is then taken unchecked, as it always was)."""
     storage = open_storage(cfg.storage)
     cc = config(obj, cfg.multi_objective)
+    baseline = gains_to_params(cfg.controller, obj.default_gains)
     try:
         study = optuna.load_study(study_name=name, storage=storage)
-        old = study.user_attrs.get("config")
-        if old is not None and old != cc:
-            diff = ", ".join(f"{k}: {old.get(k)!r} -> {v!r}" for k, v in cc.items() if old.get(k) != v)
-            raise InputError(f"--study: {name!r} was created for another objective ({diff}); choose another --study")
     except KeyError:
         directions = ["minimize"] * (len(obj.scenarios) if cfg.multi_objective else 1)
-        study = optuna.create_study(study_name=name, storage=storage, directions=directions)
-        study.set_user_attr("config", cc)
+        try:
+            study = optuna.create_study(study_name=name, storage=storage, directions=directions)
+        except optuna.exceptions.DuplicatedStudyError:  # another command created it after our load_study
+            study = optuna.load_study(study_name=name, storage=storage)
+        else:
+            study.enqueue_trial(baseline, user_attrs={"baseline": True})
+            study.set_user_attr("config", cc)
+            study.set_user_attr("sampler", cfg.sampler_name)
+            return study, 0
+    deadline, pause = time.monotonic() + cfg.grace, 0.01
+    while (old := study.user_attrs.get("config")) is None and time.monotonic() < deadline:
+        ts = study.get_trials(deepcopy=False)
+        if len(ts) > 1 or any(t.state != TrialState.WAITING for t in ts):
+            break  # trials have run: not a study being created
+        time.sleep(pause)  # polls the storage, which has no notification
+        pause = min(2 * pause, 0.2)
+    if old is not None and old != cc:
+        diff = ", ".join(f"{k}: {old.get(k)!r} -> {v!r}" for k, v in cc.items() if old.get(k) != v)
+        raise InputError(f"--study: {name!r} was created for another objective ({diff}); choose another --study")
     n_existing = len(study.get_trials(deepcopy=False))
     study.set_user_attr("sampler", cfg.sampler_name)
-    if n_existing == 0:
-        study.enqueue_trial(gains_to_params(cfg.controller, obj.default_gains), user_attrs={"baseline": True})
+    if n_existing == 0:  # a study made elsewhere, or whose creator died before its baseline
+        study.enqueue_trial(baseline, user_attrs={"baseline": True})
     return study, n_existing
 
 
