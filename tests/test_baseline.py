@@ -4,7 +4,6 @@ import numpy as np
 import pytest
 
 from controllers import CONTROLLERS
-from controllers.closed_loop import ClosedLoop
 from model.dae import IntegratorOptions
 from model.scenarios import LoopSettings
 from studies.baselines.scipy_delta import NumpyDelta
@@ -39,8 +38,9 @@ def test_reference_derivatives_agree(nd, loops):
             np.testing.assert_allclose(y, x, rtol=1e-10, atol=1e-11)
 
 
-def test_bsmc_scenario2_agrees_to_1e5_over_10s(nd):
-    wb = ClosedLoop("bsmc", LoopSettings(options=IntegratorOptions(reltol=1e-9, abstol=1e-11))).run(scenario=2, dt=1e-2)
+def test_bsmc_scenario2_agrees_to_1e5_over_10s(nd, closed_loop):
+    loop = closed_loop("bsmc", LoopSettings(options=IntegratorOptions(reltol=1e-9, abstol=1e-11)))
+    wb = loop.run(scenario=2, dt=1e-2)
     gains = CONTROLLERS["bsmc"].default_gains().to_dict()
     b = nd.simulate("bsmc", gains, 2, 10.0, t_eval=wb.t, method="BDF", rtol=1e-7, atol=1e-9)
     assert b.status == 0

@@ -2,10 +2,10 @@ import math
 
 import numpy as np
 import pytest
+from oracles import numpy_tau0
 from scipy.integrate import simpson
 
 from controllers import PDGains
-from controllers.closed_loop import ClosedLoop
 from controllers.results import convergence_time
 from model.dae import IntegratorOptions
 from model.scenarios import LoopSettings, get_scenario
@@ -25,29 +25,36 @@ def test_bsmc_paper_convergence_times(bsmc_runs, sc):
 
 
 def test_bsmc_t0_torque_spike(bsmc_runs, loops):
-    # docs/controllers.md: eq. (36) about (-6370, 1522, 2720), the variant about (-121, 34, 36)
-    np.testing.assert_allclose(bsmc_runs[1].tau[0], [-6370, 1522, 2720], rtol=2e-3)
+    # the NumPy law on the NumPy model at home, at rest (tests/oracles.py)
+    want, want_lyap = numpy_tau0("bsmc"), numpy_tau0("bsmc-lyap")
+    np.testing.assert_allclose(bsmc_runs[1].tau[0], want, rtol=1e-9)
     lyap = loops["bsmc-lyap"].run(scenario=1, duration=0.01, dt=1e-3)
-    np.testing.assert_allclose(lyap.tau[0], [-121, 34, 36], rtol=2e-2)
-    # peak metrics include t = 0
-    assert bsmc_runs[1].metrics()["peak_tau"].iloc[0] == pytest.approx(6370.25, rel=1e-4)
+    np.testing.assert_allclose(lyap.tau[0], want_lyap, rtol=1e-9)
+    # docs/controllers.md: eq. (36) about (-6370, 1522, 2720), the variant about (-121, 34, 36)
+    np.testing.assert_allclose(want, [-6370, 1522, 2720], rtol=2e-3)
+    np.testing.assert_allclose(want_lyap, [-121, 34, 36], rtol=2e-2)
+    # peak metrics include t = 0, where the command peaks
+    assert bsmc_runs[1].metrics()["peak_tau"].to_numpy() == pytest.approx(np.abs(want), rel=1e-9)
+
+
+TIGHT = IntegratorOptions(reltol=1e-9, abstol=1e-11)
 
 
 @pytest.mark.parametrize("other", ["lagrange", "ode"])
-def test_reduced_and_other_closed_loops_agree(other):
-    a = ClosedLoop("bsmc", LoopSettings("reduced", options=IntegratorOptions(reltol=1e-9, abstol=1e-11)))
-    b = ClosedLoop("bsmc", LoopSettings(other, options=IntegratorOptions(reltol=1e-9, abstol=1e-11)))
+def test_reduced_and_other_closed_loops_agree(other, closed_loop):
+    a = closed_loop("bsmc", LoopSettings("reduced", options=TIGHT))
+    b = closed_loop("bsmc", LoopSettings(other, options=TIGHT))
     ra = a.run(scenario=2, duration=2.0, dt=1e-3)
     rb = b.run(scenario=2, duration=2.0, dt=1e-3)
     assert np.max(np.abs(ra.theta - rb.theta)) <= 1e-6
     np.testing.assert_allclose(rb.p, ra.p, atol=1e-6)
 
 
-def test_default_tolerance_is_within_1e5_of_tight_run(bsmc_runs):
-    tight = ClosedLoop("bsmc", LoopSettings(options=IntegratorOptions(reltol=1e-10, abstol=1e-12)))
+def test_default_tolerance_is_within_1e5_of_tight_run(bsmc_runs, closed_loop):
+    tight = closed_loop("bsmc", LoopSettings(options=IntegratorOptions(reltol=1e-10, abstol=1e-12)))
     ref = tight.run(scenario=2, dt=1e-3)  # must succeed: the check on the IK trap
     assert np.max(np.abs(bsmc_runs[2].theta - ref.theta)) <= 1e-5
-    ode = ClosedLoop("bsmc", LoopSettings("ode")).run(scenario=2, dt=1e-3)  # the speed switch
+    ode = closed_loop("bsmc", LoopSettings("ode")).run(scenario=2, dt=1e-3)  # the speed switch
     assert np.max(np.abs(ode.theta - ref.theta)) <= 1e-5
 
 
@@ -129,15 +136,13 @@ def test_bad_run_inputs(loops):
         loops["pd"].run(scenario=99)
 
 
-def test_solver_warnings_are_collected_not_hidden():
+def test_solver_warnings_are_collected_not_hidden(closed_loop):
     """With warnings on, what SUNDIALS prints is counted into the result (and named in a failure) instead of
     being suppressed: a run starved of steps fails and says what the solver said."""
     from controllers.closed_loop import SimulationError
-    from model.dae import IntegratorOptions
-    from model.scenarios import LoopSettings
 
-    ok = ClosedLoop("pd", LoopSettings("ode", options=IntegratorOptions(reltol=1e-6, abstol=1e-8, warnings=True)))
+    ok = closed_loop("pd", LoopSettings("ode", options=IntegratorOptions(reltol=1e-6, abstol=1e-8, warnings=True)))
     assert ok.run(scenario=1, duration=1.0).warnings == ()  # a clean run: nothing said
-    starved = ClosedLoop("pd", LoopSettings("ode", options=IntegratorOptions(max_num_steps=20, warnings=True)))
+    starved = closed_loop("pd", LoopSettings("ode", options=IntegratorOptions(max_num_steps=20, warnings=True)))
     with pytest.raises(SimulationError, match="the solver said: At t = "):
         starved.run(scenario=1, duration=1.0)

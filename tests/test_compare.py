@@ -1,15 +1,18 @@
-import subprocess
-import sys
+import math
+import re
 
 import numpy as np
 import optuna
 import pandas as pd
 import pytest
+from checks import assert_png
 from optuna.trial import TrialState
+from oracles import best_feasible, complete, is_feasible
 
 from controllers import PDGains
-from studies.compare import controller_runs, main, wide_summary
+from studies.compare import controller_runs, main, mark_best, wide_summary
 from studies.simulate import simulate
+from tuning.cli import run_cli
 from tuning.gains_io import GainsFile
 from tuning.storage import open_storage
 from tuning.study_table import study_row
@@ -68,12 +71,12 @@ def test_study_table_counts_a_synthetic_study(tmp_path):
     st = optuna.create_study(study_name="syn", storage=storage)
     st.set_user_attr("config", {"controller": "pd", "scenarios": [1], "cost": "ise"})
     st.set_user_attr("sampler", "random")
-    values = [5.0, 4.0, None, 2.0, None, 1.0, 1.005, "prune"]
+    values = [5.0, 4.0, None, 2.0, None, 1.0, 1.005, "prune", 0.5]
     for i, v in enumerate(values):
         t = st.ask({"x": optuna.distributions.FloatDistribution(0, 1)})
         if i == 0:
             t.set_user_attr("baseline", True)
-        t.set_constraint("torque", 0.0)
+        t.set_constraint("torque", 0.25 if i == 8 else 0.0)  # trial 8 scores best but breaks its constraint
         if v is None:
             st.tell(t, state=TrialState.FAIL)
         elif v == "prune":
@@ -81,7 +84,7 @@ def test_study_table_counts_a_synthetic_study(tmp_path):
         else:
             st.tell(t, v)
     row = study_row(st)
-    assert (row["complete"], row["failed"], row["pruned"]) == (5, 2, 1)
+    assert (row["complete"], row["failed"], row["pruned"]) == (6, 2, 1)
     assert row["best"] == 1.0 and row["best trial"] == 5
     assert row["trials to 1%"] == 6  # trial 5 is the first within 1 % of 1.0
     assert row["baseline"] == 5.0 and row["improvement [%]"] == pytest.approx(80.0)
@@ -98,35 +101,109 @@ def test_compare_writes_tables_and_pngs(tmp_path, pd_yaml, capsys):
     assert main(["--controllers", "pd", "bsp", "--scenarios", "1", "--gains", pd_yaml, str(tmp_path / "s.yaml"),
                  "--storage", url, "--studies", "s", "--out", str(out), "--duration", "2"]) == 0
     printed = capsys.readouterr().out
-    assert "study table" in printed and "*" in printed
-    for f in ["controllers.csv", "controllers.md", "controllers_long.csv", "studies.csv", "studies.md",
-              "errors_s1.png", "histories.png", "importance_s.png"]:
+    assert "study table" in printed
+    for f in ["controllers.csv", "controllers.md", "controllers_long.csv", "studies.csv", "studies.md"]:
         assert (out / f).stat().st_size > 100, f
+    for f in ["errors_s1.png", "histories.png", "importance_s.png"]:
+        assert_png(out / f)
     table = pd.read_csv(out / "studies.csv")
     assert table.loc[0, "complete"] + table.loc[0, "failed"] == 6
+    best = best_feasible(complete(optuna.load_study(study_name="s", storage=open_storage(url))))
+    assert table.loc[0, "best trial"] == best.number and table.loc[0, "best"] == pytest.approx(best.value, rel=1e-12)
+    # the stars: in each metric column, on the rows holding the column's least value
+    shown = pd.read_csv(out / "controllers.csv", dtype=str)
+    n_starred = check_stars(shown, pd.read_csv(out / "controllers_long.csv"))
+    assert n_starred >= 8  # one per column at least: s1 ise, conv1-3, rms, peak, chatter, chatter cmd
+    # the printed table is the same one: as many stars, and the starred cells' text as in the CSV
+    head = printed.index("controller table")
+    block = printed[head:printed.index("study table")]
+    assert block.count(" *") == n_starred
+    for cell in (v for col in shown.columns[2:] for v in shown[col].dropna() if v.endswith(" *")):
+        assert cell in block, cell
 
 
-def run(args, env, cwd):
-    return subprocess.run([sys.executable, "-m", "studies.compare", *args], capture_output=True, text=True,
-                          env=env, cwd=cwd, timeout=300)
+# The wide table's columns from the long table, by the definitions of the README's compare command: per gain
+# set and scenario, ISE summed over the joints, each joint's convergence time, the worst joint's RMS after 1 s in
+# mrad, the worst joint's peak, the mean chattering (applied, commanded).
+WIDE_COLUMNS = {
+    "ise": lambda g: g["ise"].sum(),
+    "conv1 [s]": lambda g: g.loc[g.joint == 1, "convergence_time"].iloc[0],
+    "conv2 [s]": lambda g: g.loc[g.joint == 2, "convergence_time"].iloc[0],
+    "conv3 [s]": lambda g: g.loc[g.joint == 3, "convergence_time"].iloc[0],
+    "rms [mrad]": lambda g: 1e3 * g["rms_err_after_1s"].max(),
+    "peak [N m]": lambda g: g["peak_tau"].max(),
+    "chatter [N m/s]": lambda g: g["chattering"].mean(),
+    "chatter cmd [N m/s]": lambda g: g["chattering_cmd"].mean(),
+}
 
 
-def test_error_cases_exit_2(tmp_path, cli_env, pd_yaml):
+def check_stars(shown: pd.DataFrame, long: pd.DataFrame) -> int:
+    """Every metric column of `shown` (the written controller table, as text) has its star(s) exactly on the
+    row(s) whose value, recomputed from the long table, is the column's least (NaN, 'never', is never least),
+    and the starred text is the least of the column's printed numbers. Returns the number of stars."""
+    n = 0
+    rows = list(zip(shown["controller"], shown["gains"], strict=True))
+    for col in shown.columns[2:]:
+        cells = shown[col].fillna("").tolist()
+        starred = {i for i, c in enumerate(cells) if c.endswith(" *")}
+        if not re.fullmatch(r"s\d+ .+", col):  # requirements, fair's limit column: no metric, no star
+            assert not starred, col
+            continue
+        scenario, metric = col.split(" ", 1)
+        raw = np.array([WIDE_COLUMNS[metric](long[(long.controller == c) & (long.gains == g)
+                                                  & (long.scenario == int(scenario[1:]))]) for c, g in rows], float)
+        finite = np.isfinite(raw)
+        assert [c == "never" for c in cells] == list(~finite), (col, cells)
+        if not finite.any():
+            assert not starred, col
+            continue
+        least = np.min(raw[finite])
+        assert starred == set(np.flatnonzero(finite & (raw == least))), (col, cells, raw)
+        printed = np.array([float(c.removesuffix(" *")) if c != "never" else math.inf for c in cells])
+        for i in starred:
+            assert printed[i] == np.min(printed), (col, cells)
+            assert printed[i] == pytest.approx(least, rel=5e-4)  # its 4 significant digits
+        n += len(starred)
+    return n
+
+
+def test_star_check_catches_a_misplaced_star(tmp_path):
+    """check_stars on a table from controller_runs, then with one star moved: the check must fail."""
+    long, _ = controller_runs(["pd", "bsp"], [1], [], duration=1.5)
+    shown = mark_best(wide_summary(long)).astype(str)
+    long.to_csv(tmp_path / "long.csv", index=False)
+    long = pd.read_csv(tmp_path / "long.csv")
+    assert check_stars(shown, long) >= 8
+    col = "s1 ise"
+    i = [k for k, v in enumerate(shown[col]) if v.endswith(" *")][0]
+    moved = shown.copy()
+    moved.loc[i, col] = moved.loc[i, col].removesuffix(" *")
+    moved.loc[1 - i, col] = moved.loc[1 - i, col] + " *"
+    with pytest.raises(AssertionError):
+        check_stars(moved, long)
+
+
+def test_error_cases_exit_2(tmp_path, pd_yaml, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    work = sorted(tmp_path.iterdir())
+
+    def bad(args, needle):
+        assert run_cli(main, args) == 2
+        err = capsys.readouterr().err
+        assert needle in err and err.count("\n") == 1 and err.startswith("error: "), err  # one line
+        assert sorted(tmp_path.iterdir()) == work  # nothing created (no storage, no runs/compare)
+
     url = f"journal:{tmp_path / 'j.log'}"
-    r = run(["--storage", url, "--studies", "nope"], cli_env, tmp_path)
-    assert r.returncode == 2 and "does not exist" in r.stderr
-    assert not (tmp_path / "j.log").exists()  # a reading command creates no storage
+    bad(["--storage", url, "--studies", "nope"], "does not exist")  # a reading command creates no storage
     storage = open_storage(url)
     optuna.create_study(study_name="only", storage=storage)
-    r = run(["--storage", url, "--studies", "nope"], cli_env, tmp_path)
-    assert r.returncode == 2 and "no study 'nope'" in r.stderr
-    r = run(["--controllers", "bsmc", "--gains", pd_yaml], cli_env, tmp_path)
-    assert r.returncode == 2 and "not in --controllers" in r.stderr
+    work = sorted(tmp_path.iterdir())
+    bad(["--storage", url, "--studies", "nope"], "no study 'nope'")
+    bad(["--controllers", "bsmc", "--gains", pd_yaml], "not in --controllers")
     empty = f"journal:{tmp_path / 'empty.log'}"
     open_storage(empty)  # creates an empty journal
-    r = run(["--storage", empty, "--all-studies"], cli_env, tmp_path)
-    assert r.returncode == 2 and "holds no study" in r.stderr
-    assert "Traceback" not in r.stderr
+    work = sorted(tmp_path.iterdir())
+    bad(["--storage", empty, "--all-studies"], "holds no study")
 
 
 def test_fair_runs_all_controllers_under_one_limit(tmp_path, capsys):
@@ -136,8 +213,24 @@ def test_fair_runs_all_controllers_under_one_limit(tmp_path, capsys):
                "--storage", f"journal:{tmp_path / 'f.log'}", "--out", str(tmp_path / "fair"), "--max-torque", "60"])
     out = capsys.readouterr().out
     assert "peak > 60 N m" in out and "BREAKS" in out  # bsmc-lyap's defaults ask for 121 N m
-    assert rc in (0, 1)
-    assert (tmp_path / "fair" / "fair.csv").exists()
+    # the outcome, from the stored trials: bsp's defaults (trial 0) command 42 N m, so bsp is feasible whatever
+    # the sampler does; bsmc-lyap's (121 N m) are not, and with seed 0 a sampled trial (trial 1) meets the limit.
+    # Every controller then has gains: exit 0
+    storage = open_storage(f"journal:{tmp_path / 'f.log'}")
+    feasible = {c: [t.number for t in complete(optuna.load_study(study_name=f"fair-{c}-s1-ise-max60-seed0",
+                                                                  storage=storage)) if is_feasible(t)]
+                for c in ("bsp", "bsmc-lyap")}
+    assert 0 in feasible["bsp"] and 0 not in feasible["bsmc-lyap"] and feasible["bsmc-lyap"], feasible
+    assert rc == 0
+    shown = pd.read_csv(tmp_path / "fair" / "fair.csv", dtype=str)
+    long = pd.read_csv(tmp_path / "fair" / "fair_long.csv")
+    assert len(shown) == 4  # two defaults, two tuned
+    # BREAKS exactly where the row's peak |tau_cmd| (from the long table) is above the limit
+    peak = [long[(long.controller == c) & (long.gains == g)]["peak_tau"].max()
+            for c, g in zip(shown["controller"], shown["gains"], strict=True)]
+    assert shown["peak > 60 N m"].tolist() == ["BREAKS" if v > 60 else "ok" for v in peak]
+    assert shown["peak > 60 N m"].tolist().count("BREAKS") == 1
+    check_stars(shown, long)
 
 
 # ---------------------------------------------------------------- fair over seeds: statistics and median seeds

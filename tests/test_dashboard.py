@@ -24,9 +24,7 @@ import pytest
 pytest.importorskip("optuna_dashboard", reason="optuna-dashboard is not installed (pip install -e '.[test]')")
 
 import optuna  # noqa: E402
-from optuna.trial import TrialState  # noqa: E402
-
-from tuning.study import best_trial, feasible  # noqa: E402
+from oracles import best_feasible, complete, is_feasible  # noqa: E402
 
 STUDY = "dash"
 HOST = "127.0.0.1"
@@ -81,16 +79,17 @@ def test_dashboard_shows_tools_feasibility_and_best(tmp_path):
     log = tmp_path / "journal.log"
     rc = main(["--scenario", "2", "--trials", "30", "--seed", "1", "--storage", f"journal:{log}",
                "--study", STUDY, "--export", str(tmp_path / "g.yaml"), "--no-summary", "--require", REQUIRE])
-    assert rc in (0, 1)
 
     storage = optuna.storages.JournalStorage(optuna.storages.journal.JournalFileBackend(str(log)))
     study = optuna.load_study(study_name=STUDY, storage=storage)
-    done = study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
-    tool_feasible = {t.number: feasible(t) for t in done}
+    done = complete(study)
+    # feasibility read from each trial's own constraint values (tests/oracles.py), not from the tool's helpers
+    tool_feasible = {t.number: is_feasible(t) for t in done}
     assert any(tool_feasible.values()) and not all(tool_feasible.values()), \
         f"{REQUIRE!r} should leave both feasible and infeasible trials: {tool_feasible}"
-    best = best_trial(study)
-    assert best is not None and tool_feasible[best.number]
+    assert rc == 0  # a feasible trial exists, so the search succeeds
+    best = best_feasible(done)
+    assert best is not None
 
     port = free_port()
     proc = subprocess.Popen(dashboard_command(log, port), stdin=subprocess.DEVNULL,

@@ -1,16 +1,13 @@
 """Real drives (scenarios 3 and 4): saturation, zero-order hold, sensing, mismatch."""
 
-import subprocess
-import sys
-
 import numpy as np
 import pandas as pd
 import pytest
 
 from controllers import CONTROLLERS
-from controllers.closed_loop import ClosedLoop
 from model.dae import IntegratorOptions
 from model.scenarios import SCENARIOS, Drive, LoopSettings, Scenario, get_scenario
+from tuning.cli import run_cli
 
 
 @pytest.fixture(scope="module")
@@ -35,11 +32,12 @@ def test_scenarios_3_and_4_are_registered():
     assert SCENARIOS[1].settings == LoopSettings() == SCENARIOS[2].settings
 
 
-def test_saturation_in_the_csv(tmp_path, cli_env):
+def test_saturation_in_the_csv(tmp_path, capsys):
+    from studies.simulate import main
+
     csv = tmp_path / "s3.csv"
-    r = subprocess.run([sys.executable, "-m", "studies.simulate", "--controller", "bsmc", "--scenario", "3",
-                        "--duration", "2", "--csv", str(csv)], capture_output=True, text=True, env=cli_env, timeout=300)
-    assert r.returncode == 0, r.stderr
+    assert run_cli(main, ["--controller", "bsmc", "--scenario", "3", "--duration", "2", "--csv", str(csv)]) == 0
+    stdout = capsys.readouterr().out
     df = pd.read_csv(csv)
     tau = df[["tau1", "tau2", "tau3"]].to_numpy()
     cmd = df[["tau_cmd1", "tau_cmd2", "tau_cmd3"]].to_numpy()
@@ -47,7 +45,7 @@ def test_saturation_in_the_csv(tmp_path, cli_env):
     assert np.max(np.abs(cmd)) > 1000.0  # what was asked
     np.testing.assert_allclose(tau, np.clip(cmd, -30, 30), atol=1e-12)
     frac = np.mean(np.abs(cmd) > 30.0, axis=0)
-    line = [ln for ln in r.stdout.splitlines() if ln.strip().startswith("bsmc ")]
+    line = [ln for ln in stdout.splitlines() if ln.strip().startswith("bsmc ")]
     assert len(line) == 3
     printed = [float(ln.split()[-1]) for ln in line]
     np.testing.assert_allclose(printed, frac, atol=6e-4)  # 4 significant digits in the table
@@ -63,9 +61,9 @@ def test_zero_order_hold_is_piecewise_constant(bsmc):
     assert len(changes) > 50 and np.all(k[changes] % 4 == 0)  # only at sample instants
 
 
-def test_fast_sampling_approaches_the_continuous_loop(bsmc):
+def test_fast_sampling_approaches_the_continuous_loop(bsmc, closed_loop):
     offset = np.array([0.01, -0.01, 0.01])  # 10 mrad off the reference
-    cont = ClosedLoop("bsmc", LoopSettings(options=IntegratorOptions(reltol=1e-9, abstol=1e-11))).run(
+    cont = closed_loop("bsmc", LoopSettings(options=IntegratorOptions(reltol=1e-9, abstol=1e-11))).run(
         scenario=2, start="reference", duration=2.0, dt=1e-3, offset=offset)
     fast = bsmc.run(scenario=get_scenario(2, sample_rate=20_000.0), start="reference", duration=2.0, dt=1e-3,
                     offset=offset)
@@ -85,7 +83,7 @@ def test_noise_reproducible_per_seed(bsmc):
     np.testing.assert_allclose(a.theta_meas / q, np.round(a.theta_meas / q), atol=1e-6)  # on the encoder grid
 
 
-def test_mismatch_factor_one_reproduces_the_nominal_run(loops):
+def test_mismatch_factor_one_reproduces_the_nominal_run(loops, closed_loop):
     loop = loops["bsmc-lyap"]
     nominal = loop.run(scenario=2)
     same = loop.run(scenario=get_scenario(2, mismatch_m1=1.0, mismatch_m_b=1.0, mismatch_I_ly=1.0, m_load=0.0))
@@ -93,7 +91,7 @@ def test_mismatch_factor_one_reproduces_the_nominal_run(loops):
     heavier = loop.run(scenario=get_scenario(2, m_load=0.3))
     assert abs(heavier.cost() - nominal.cost()) > 1e-6
     # the payload as a parameter equals a plant built with it
-    built = ClosedLoop("bsmc-lyap", params=loop.params.replace(m_load=0.3), nominal=loop.params)
+    built = closed_loop("bsmc-lyap", params=loop.params.replace(m_load=0.3), nominal=loop.params)
     np.testing.assert_allclose(built.run(scenario=2).ise, heavier.ise, rtol=1e-7)
 
 
@@ -109,8 +107,8 @@ def test_friction_and_velocity_limit(loops):
     assert np.all(lim.tau[fast] * lim.dtheta[fast] <= 1e-9)  # it never pushes a joint beyond v_max
 
 
-def test_soft_start_removes_the_t0_spike():
-    soft = ClosedLoop("bsmc", LoopSettings(soft_start=0.5))
+def test_soft_start_removes_the_t0_spike(closed_loop):
+    soft = closed_loop("bsmc", LoopSettings(soft_start=0.5))
     res = soft.run(scenario=get_scenario(2, soft_start=0.5), dt=1e-3)
     assert np.max(np.abs(res.tau_cmd)) < 50.0  # against 6370 N m from home without it
     assert res.metrics()["rms_err_after_1s"].max() < 2e-3
@@ -126,7 +124,7 @@ def test_every_controller_runs_on_real_drives(name, sc, loop_for):
     assert np.all(np.isfinite(res.theta)) and np.max(np.abs(res.tau)) <= 30.0 + 1e-12
 
 
-def test_drive_validation():
+def test_drive_validation(loops):
     with pytest.raises(ValueError, match="tau_max"):
         Drive(tau_max=-1.0)
     with pytest.raises(ValueError, match="sample_rate"):
@@ -136,4 +134,4 @@ def test_drive_validation():
     with pytest.raises(ValueError, match="formulation"):
         get_scenario(3, formulation="reduced")  # a sampled loop runs ode+rk4: asked for explicitly, refused
     with pytest.raises(ValueError, match="sample_rate"):
-        ClosedLoop("pd").run(scenario=3)  # a continuous loop does not silently become a sampled one
+        loops["pd"].run(scenario=3)  # a continuous loop does not silently become a sampled one

@@ -63,7 +63,7 @@ README_CONVERGENCE = {
 
 
 @pytest.mark.parametrize("name", list(README_CONVERGENCE))
-def test_readme_convergence_times_of_the_default_gains(name, loops):
+def test_readme_convergence_times_of_the_default_gains(name, loops, nd):
     text, claimed = README_CONVERGENCE[name]
     assert text in (ROOT / "README.md").read_text(), "the README no longer states these times"
     res = loops[name].run(scenario=1, start="home", duration=10.0, dt=1e-3)
@@ -74,3 +74,12 @@ def test_readme_convergence_times_of_the_default_gains(name, loops):
         assert 0 < outside[-1] + 1 < len(res.t)
         assert conv[j] == pytest.approx(res.t[outside[-1] + 1], abs=1e-12)
     np.testing.assert_allclose(conv, claimed, rtol=0, atol=0.02)
+    # and the same times from the independent NumPy closed loop (solve_ivp), over the first 1.5 s: a workbench
+    # error that left the band again later would give a later time than this
+    t = res.t[res.t <= 1.5 + 1e-12]
+    b = nd.simulate(name, CONTROLLERS[name].default_gains().to_dict(), 1, 1.5, t_eval=t, method="LSODA",
+                    rtol=1e-8, atol=1e-10)
+    assert b.status == 0
+    e = b.theta - np.array([nd.reference(ti)[0] for ti in b.t])
+    want = [b.t[np.flatnonzero(np.abs(e[:, j]) >= 2e-3)[-1] + 1] for j in range(3)]
+    np.testing.assert_allclose(conv, want, rtol=0, atol=1e-3 + 1e-12)  # one 1 ms sample at most

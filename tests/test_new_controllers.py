@@ -7,10 +7,11 @@ from typing import ClassVar
 
 import numpy as np
 import pytest
+from oracles import HOME, numpy_tau0
 
 from controllers import CONTROLLERS, CTCGains, STSMCGains
 from controllers.base import Controller, Gains
-from controllers.closed_loop import ClosedLoop
+from model.dae import IntegratorOptions
 from model.scenarios import LoopSettings, get_scenario
 from studies.baselines.scipy_delta import NumpyDelta
 
@@ -20,27 +21,47 @@ def window(res, a, b):
 
 
 # ------------------------------------------------------------------------------------------------ CTC
-def test_ctc_error_is_the_critically_damped_response(loops):
+TIGHT = IntegratorOptions(reltol=1e-9, abstol=1e-11)
+
+
+def ctc_analytic(t):
     """Exact model, no disturbance: e1'' + Kd e1' + Kp e1 = 0, so from home at rest
-    e1(t) = (e0 + (e0' + w e0) t) exp(-w t) with w = sqrt(Kp) = Kd / 2."""
+    e1(t) = (e0 + (e0' + w e0) t) exp(-w t) with w = sqrt(Kp) = Kd / 2; e0 and e0' = -theta_d'(0) from the
+    NumPy kinematics and reference (studies/baselines/scipy_delta.py), not from the workbench."""
+    nd = NumpyDelta()
+    th_d, dth_d, _ = nd.reference(0.0)
+    e0, de0 = nd.ik(HOME) - th_d, -dth_d
+    w = np.sqrt(CTCGains().kp)
+    t = np.asarray(t, float)[:, None]
+    return (e0 + (de0 + w * e0) * t) * np.exp(-w * t)
+
+
+# the largest |e1 - analytic| measured over 1.5 s: 1.3e-6 rad at the default tolerance (reltol 1e-6, abstol
+# 1e-8), 2.9e-9 rad at reltol 1e-9, abstol 1e-11: the bound is a few times each, so it scales with the tolerance
+@pytest.mark.parametrize("options, bound", [(None, 5e-6), (TIGHT, 1e-8)], ids=["default-tol", "tight-tol"])
+def test_ctc_error_is_the_critically_damped_response(options, bound, closed_loop):
     g = CTCGains()
-    w = np.sqrt(g.kp)
-    np.testing.assert_allclose(g.kd, 2.0 * w, rtol=1e-15)  # the defaults are critically damped
-    loop = loops["ctc"]
+    np.testing.assert_allclose(g.kd, 2.0 * np.sqrt(g.kp), rtol=1e-15)  # the defaults are critically damped
+    loop = closed_loop("ctc", LoopSettings(formulation="ode" if options else None, options=options))
     res = loop.run(g, scenario=1, start="home", duration=1.5, dt=1e-3)
-    e0 = res.err[0]
-    de0 = -np.asarray(loop.reference.joint(0.0)[1]).ravel()  # at rest: e1'(0) = -theta_d'(0)
-    t = res.t[:, None]
-    want = (e0 + (de0 + w * e0) * t) * np.exp(-w * t)
-    assert np.max(np.abs(res.err - want)) < 1e-5
+    dev = np.max(np.abs(res.err - ctc_analytic(res.t)))
+    assert dev < bound, dev
+    assert np.max(np.abs(res.err)) > 0.3  # a real transient, 1e4 times the bound
 
 
 def test_ctc_default_figures(loops):
     loop = loops["ctc"]
     res = loop.run(scenario=1, start="home", duration=10.0, dt=1e-3)
-    np.testing.assert_allclose(res.metrics()["convergence_time"].to_numpy(), (0.121, 0.555, 0.626), atol=2e-3)
-    np.testing.assert_allclose(res.tau0, (-241.27, 48.00, 60.49), atol=0.01)
+    conv = res.metrics()["convergence_time"].to_numpy()
+    # the analytic response on the same grid: the grid time after its last sample outside 2 mrad
+    e = ctc_analytic(res.t)
+    want = [res.t[np.flatnonzero(np.abs(e[:, j]) >= 2e-3)[-1] + 1] for j in range(3)]
+    np.testing.assert_allclose(conv, want, atol=1e-3 + 1e-12)  # a 1e-6 rad error moves it one sample at most
+    np.testing.assert_allclose(conv, (0.121, 0.555, 0.626), atol=2e-3)  # the README's figures
+    np.testing.assert_allclose(res.tau0, numpy_tau0("ctc"), rtol=1e-9)
+    np.testing.assert_allclose(res.tau0, (-241.27, 48.00, 60.49), atol=0.01)  # the README's figures
     assert np.max(np.abs(res.tau_cmd)) == pytest.approx(np.max(np.abs(res.tau0)))  # the peak is the t = 0 command
+    # no independent answer for the scenario-2 RMS (a 10 s NumPy run); the README's figures
     rms = loop.run(scenario=2, start="home", duration=10.0, dt=1e-3).metrics()["rms_err_after_1s"].to_numpy()
     np.testing.assert_allclose(rms, (0.407e-3, 6.42e-3, 4.15e-3), rtol=0.01)
 
@@ -49,7 +70,10 @@ def test_ctc_default_figures(loops):
 def test_stsmc_default_figures(loops):
     loop = loops["stsmc"]
     res = loop.run(scenario=1, start="home", duration=10.0, dt=1e-3)
+    # the README's convergence times (a NumPy run to check them against takes a minute: LSODA on the smoothed
+    # sign); the t = 0 command against the NumPy law
     np.testing.assert_allclose(res.metrics()["convergence_time"].to_numpy(), (0.116, 0.548, 0.603), atol=2e-3)
+    np.testing.assert_allclose(res.tau0, numpy_tau0("stsmc"), rtol=1e-9)
     np.testing.assert_allclose(res.tau0, (-129.21, 25.20, 29.85), atol=0.01)
     # scenario 2: the step of d1 at 2 s does not show in e1 (docs of STSMCGains)
     r2 = loop.run(scenario=2, start="home", duration=3.0, dt=1e-3)
@@ -83,11 +107,9 @@ def test_stsmc_bound_of_the_perturbation_rate():
 
 
 @pytest.mark.parametrize("name", ["ctc", "stsmc"])
-def test_closed_loop_agrees_with_the_numpy_baseline(name):
+def test_closed_loop_agrees_with_the_numpy_baseline(name, closed_loop):
     """An independent closed loop (NumPy + solve_ivp, the law's state integrated with it) in scenario 2."""
-    from model.dae import IntegratorOptions
-
-    loop = ClosedLoop(name, LoopSettings(formulation="ode", options=IntegratorOptions(reltol=1e-9, abstol=1e-11)))
+    loop = closed_loop(name, LoopSettings(formulation="ode", options=TIGHT))
     wb = loop.run(scenario=2, start="home", duration=2.5, dt=1e-2)
     b = NumpyDelta().simulate(name, CONTROLLERS[name].default_gains().to_dict(), 2, 2.5, t_eval=wb.t,
                               method="LSODA", rtol=1e-9, atol=1e-11)
@@ -154,10 +176,10 @@ def test_sampled_state_is_one_euler_step_per_sample(loop_for):
     assert np.max(np.abs(v)) > 1.0  # the state did move (so the check above involves it)
 
 
-def test_lagrange_formulation_carries_the_law_state():
-    loop = ClosedLoop("stsmc", LoopSettings(formulation="lagrange"))
+def test_lagrange_formulation_carries_the_law_state(loops, closed_loop):
+    loop = closed_loop("stsmc", LoopSettings(formulation="lagrange"))
     assert loop.nx == 12 + 3
-    ref = ClosedLoop("stsmc").run(scenario=2, duration=1.0, dt=1e-2)
+    ref = loops["stsmc"].run(scenario=2, duration=1.0, dt=1e-2)
     res = loop.run(scenario=2, duration=1.0, dt=1e-2)
     assert np.max(np.abs(res.theta - ref.theta)) < 1e-4
     np.testing.assert_allclose(res.tau0, ref.tau0, rtol=1e-12)

@@ -1,5 +1,6 @@
 import numpy as np
 import pytest
+from checks import assert_png
 
 from controllers import BSMCGains
 from controllers.lyapunov import errors_along, v2dot
@@ -28,9 +29,10 @@ def test_paper_command_writes_figures_and_tables(tmp_path, capsys):
     names = {p.name for p in tmp_path.iterdir()}
     for n in ["fig4_disturbance.png", "fig5_trajectory_s1.png", "fig6_joint_errors_s1.png",
               "fig7_joint_angles_s1.png", "fig8_trajectory_s2.png", "fig9_joint_errors_s2.png",
-              "fig10_joint_angles_s2.png", "lyapunov_along_runs.png", "lyapunov_sweep.png", "convergence.md"]:
+              "fig10_joint_angles_s2.png", "lyapunov_along_runs.png", "lyapunov_sweep.png"]:
         assert n in names
-        assert (tmp_path / n).stat().st_size > 1000
+        assert_png(tmp_path / n)
+    assert "convergence.md" in names
     md = (tmp_path / "convergence.md").read_text()
     assert "about 0.6" in md and "Lyapunov" in md
     out = capsys.readouterr().out

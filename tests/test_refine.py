@@ -8,9 +8,10 @@ import numpy as np
 import optuna
 import pytest
 from optuna.trial import TrialState
+from oracles import best_feasible, is_feasible, named
 
 import tuning.refine as refine_mod
-from model.dae import IntegratorOptions
+from model.dae import IntegratorOptions, scratch_cwd
 from tuning import search
 from tuning.cli import run_cli
 from tuning.gains_io import load_gains
@@ -18,12 +19,77 @@ from tuning.objective import Objective
 from tuning.refine import SmoothProblem, refine
 from tuning.search import SearchConfig, run_search
 from tuning.space import gains_to_params, params_to_gains
-from tuning.study import best_trial, feasible
 
 
 @pytest.fixture(autouse=True)
 def _scratch_cwd(tmp_path_factory, monkeypatch):
     monkeypatch.chdir(tmp_path_factory.mktemp("cwd"))  # CasADi may write jit_tmp.c into the cwd
+
+
+def _feasible(t: optuna.trial.FrozenTrial) -> bool:
+    """The stated rule, not tuning.study's: complete, and every named constraint <= 0."""
+    return t.state == TrialState.COMPLETE and is_feasible(t)
+
+
+# A smooth model takes seconds to build: one bsmc model for the tests below that need one but not a particular
+# duration or tolerance (3 s: 2 s of the rms window, whose row is curved, and the peak and conv rows)
+@pytest.fixture(scope="module")
+def bsmc_obj() -> Objective:
+    obj = Objective("bsmc", (2,), duration=3.0)
+    obj.baseline()  # cached on the objective: the same bounds for every test
+    return obj
+
+
+def _state(problem: SmoothProblem) -> dict:
+    """What a test could leave changed on a shared model: its attributes (rebound, added, removed), the arrays'
+    and rows' contents, the objective's fields. solve() makes its own _Model (deadline, cache) per call."""
+    def seen(v):
+        if isinstance(v, np.ndarray):
+            return v.tobytes()
+        return repr(v) if isinstance(v, list | Objective | IntegratorOptions) else id(v)
+
+    return {k: seen(v) for k, v in vars(problem).items()}
+
+
+@pytest.fixture(scope="module")
+def _bsmc_model(bsmc_obj) -> tuple[SmoothProblem, dict]:
+    with scratch_cwd("delta-test-refine-"):
+        problem = SmoothProblem(bsmc_obj)  # the model refine() builds: OPTIONS
+    return problem, _state(problem)
+
+
+@pytest.fixture
+def bsmc_model(_bsmc_model) -> SmoothProblem:
+    problem, built = _bsmc_model
+    assert _state(problem) == built, "an earlier test changed the shared smooth model"
+    return problem
+
+
+@pytest.fixture(scope="module")
+def _search_models() -> dict:
+    return {}
+
+
+@pytest.fixture
+def search_model(_search_models, monkeypatch) -> list:
+    """refine() builds its model from the search's objective; the searches below differ only in their seed, which
+    only a random disturbance reads (DisturbanceSpec.vector), so they share one model, built by the first.
+    Returns the objectives refine() asked a model for."""
+    asked, build = [], refine_mod.SmoothProblem
+
+    def shared(obj: Objective) -> SmoothProblem:
+        asked.append(obj)
+        assert obj.disturbance != "random" and not obj.robust, "the seed would matter"
+        key = repr(replace(obj, seed=0, robust_seed=0))
+        if key not in _search_models:
+            problem = build(obj)
+            _search_models[key] = problem, _state(problem)
+        problem, built = _search_models[key]
+        assert _state(problem) == built, "an earlier search changed the shared smooth model"
+        return problem
+
+    monkeypatch.setattr(refine_mod, "SmoothProblem", shared)
+    return asked
 
 
 def _start(obj: Objective) -> dict:
@@ -56,9 +122,9 @@ def _ad_against_fd(tight: SmoothProblem, fine: SmoothProblem, x: np.ndarray, row
     return y
 
 
-def test_ad_of_the_cost_and_of_the_rms_row_agrees_with_central_differences():
-    obj = Objective("bsmc", (2,), duration=3.0)
-    tight = SmoothProblem(obj, IntegratorOptions(reltol=1e-9, abstol=1e-11, max_num_steps=1_000_000))
+def test_ad_of_the_cost_and_of_the_rms_row_agrees_with_central_differences(bsmc_obj, bsmc_model):
+    """The AD of the model IPOPT is given (OPTIONS, 1e-8) against central differences of a 1e-11 one."""
+    obj, tight = bsmc_obj, bsmc_model
     fine = SmoothProblem(obj, IntegratorOptions(reltol=1e-11, abstol=1e-13, max_num_steps=1_000_000))
     x = tight.x_of(_start(obj))
     y = _ad_against_fd(tight, fine, x, "s2_rms_2")
@@ -89,9 +155,8 @@ class _Clock:
         return self.now
 
 
-def test_ipopt_gets_what_is_left_of_the_budget_less_one_gradient(monkeypatch):
-    obj = Objective("bsmc", (2,), duration=2.0)
-    problem = SmoothProblem(obj)
+def test_ipopt_gets_what_is_left_of_the_budget_less_one_gradient(monkeypatch, bsmc_obj, bsmc_model):
+    obj, problem = bsmc_obj, bsmc_model
     seen = {}
     real = refine_mod.ca.nlpsol
 
@@ -148,14 +213,12 @@ def test_a_budget_below_the_minimum_builds_nothing_and_names_the_flag(monkeypatc
         assert "below the 10 s" in lines[0] and limit in lines[0] and "the search's best stands" in lines[0]
 
 
-def test_a_budget_too_short_for_one_iteration_records_nothing_and_says_so():
+def test_a_budget_too_short_for_one_iteration_records_nothing_and_says_so(bsmc_obj, bsmc_model):
     optuna.logging.set_verbosity(optuna.logging.ERROR)
-    obj = Objective("bsmc", (2,), duration=2.0)
-    obj.baseline()
+    obj, problem = bsmc_obj, bsmc_model
     study = optuna.create_study()
     study.enqueue_trial(_start(obj))
     study.optimize(lambda tr: obj(tr), n_trials=1)
-    problem = SmoothProblem(obj)
     lines = []
 
     def never(params, attrs):
@@ -189,7 +252,7 @@ def test_the_default_budget_is_the_search_time_and_never_past_the_timeout():
     assert search.search_time_limit(cfg) is None
 
 
-def test_refine_with_two_workers_refines_in_the_parent_after_the_workers(tmp_path, monkeypatch):
+def test_refine_with_two_workers_refines_in_the_parent_after_the_workers(tmp_path, monkeypatch, search_model):
     monkeypatch.setattr(refine_mod, "MAX_ITER", 4)
     lines = []
     res = run_search(SearchConfig(scenarios=(2,), trials=8, workers=2, seed=5, refine=1, refine_time=600.0,
@@ -199,12 +262,19 @@ def test_refine_with_two_workers_refines_in_the_parent_after_the_workers(tmp_pat
     searched = [t for t in trials if t.user_attrs.get("source") != "refine"]
     refined = [t for t in trials if t.user_attrs.get("source") == "refine"]
     assert len(searched) == 8  # the workers' trials, then the refinement's own
-    best = min((t for t in searched if feasible(t)), key=lambda t: t.values[0])
+    best = best_feasible(searched)
     assert refined and all(t.user_attrs["refined_from"] == best.number for t in refined)
     assert min(t.number for t in refined) > max(t.number for t in searched)
+    # after the workers: every refined trial began once the last searched one had ended
+    assert min(t.datetime_start for t in refined) >= max(t.datetime_complete for t in searched)
+    assert search_model == [res.objective]  # the model of the search's own objective, built in the parent
+    # the budget reached the refinement, and the recorded refine time covers the refinement's own trials
+    assert res.refine_budget == 600.0
+    [head] = [ln for ln in lines if ln.startswith(f"refine from trial {best.number} ")]
+    assert "of the budget of 600.0 s)" in head
+    assert res.refine_wall >= sum((t.datetime_complete - t.datetime_start).total_seconds() for t in refined)
     gf = load_gains(res.export_path)
-    assert gf.tuned["value"] <= best.values[0] and feasible(res.study.trials[gf.tuned["trial"]])
-    assert res.refine_budget == 600.0 and res.refine_wall > 0
+    assert gf.tuned["value"] <= best.values[0] and _feasible(res.study.trials[gf.tuned["trial"]])
 
 
 def _in_memory_run_trial(study, obj):
@@ -215,20 +285,20 @@ def _in_memory_run_trial(study, obj):
     return run_trial
 
 
-def test_a_refinement_from_an_infeasible_start_comes_back_feasible_or_says_it_failed(monkeypatch):
+def test_a_refinement_from_an_infeasible_start_comes_back_feasible_or_says_it_failed(monkeypatch, bsmc_obj,
+                                                                                       bsmc_model):
     monkeypatch.setattr(refine_mod, "MAX_ITER", 8)
     optuna.logging.set_verbosity(optuna.logging.ERROR)
-    obj = Objective("bsmc", (2,), duration=4.0)
-    obj.baseline()
+    obj = bsmc_obj
     study = optuna.create_study()
     bad = gains_to_params("bsmc", obj.default_gains)
     bad["eta_1"] *= 1.1  # a larger command at t = 0 than the baseline's: the peak requirement fails
     study.enqueue_trial(bad)
     study.optimize(lambda tr: obj(tr), n_trials=1)
     start = study.trials[0]
-    assert start.state == TrialState.COMPLETE and not feasible(start)
+    assert start.state == TrialState.COMPLETE and named(start)["s2_peak_1"] > 0, named(start)
     lines = []
-    [out] = refine(obj, study, 1, _in_memory_run_trial(study, obj), lines.append, starts=[start])
+    [out] = refine(obj, study, 1, _in_memory_run_trial(study, obj), lines.append, starts=[start], problem=bsmc_model)
     assert len(lines) == 2 and lines[0].startswith(f"refine from trial {start.number}")
     tried = [t for t in study.trials if t.user_attrs.get("source") == "refine"]
     assert [t.number for t in tried] == out.tried and 1 <= len(tried) <= refine_mod.MAX_TRIALS
@@ -236,18 +306,17 @@ def test_a_refinement_from_an_infeasible_start_comes_back_feasible_or_says_it_fa
     # it must come back feasible here (8 iterations from a 10 % peak violation); "feasible now" says so
     assert out.improved, lines[1]
     t = study.trials[out.trial]
-    assert t.state == TrialState.COMPLETE and feasible(t), "a refined trial reported better must be feasible"
+    assert _feasible(t), "a refined trial reported better must be feasible"
     assert lines[1].startswith(f"refine: trial {start.number} -> trial {t.number}") and "feasible now" in lines[1]
-    assert best_trial(study).number == t.number
+    assert best_feasible(study.trials).number == t.number
     # every candidate tried before the kept one failed the trial's own check
-    assert all(not feasible(u) for u in tried if u.number != t.number)
+    assert all(not _feasible(u) for u in tried if u.number != t.number)
 
 
-def test_a_refinement_that_cannot_help_leaves_nothing_feasible_and_says_so(monkeypatch):
+def test_a_refinement_that_cannot_help_leaves_nothing_feasible_and_says_so(monkeypatch, bsmc_obj, bsmc_model):
     """The failure branch on purpose: every candidate the trial evaluates comes back infeasible."""
     optuna.logging.set_verbosity(optuna.logging.ERROR)
-    obj = Objective("bsmc", (2,), duration=4.0)
-    obj.baseline()
+    obj = bsmc_obj
     study = optuna.create_study()
     bad = gains_to_params("bsmc", obj.default_gains)
     bad["eta_1"] *= 1.1
@@ -262,34 +331,34 @@ def test_a_refinement_that_cannot_help_leaves_nothing_feasible_and_says_so(monke
         return study.trials[-1]
 
     lines = []
-    [out] = refine(obj, study, 1, run_infeasible, lines.append, starts=[start])
+    [out] = refine(obj, study, 1, run_infeasible, lines.append, starts=[start], problem=bsmc_model)
     assert not out.improved and out.trial is None
     assert "the search's best stands" in lines[-1]
     assert 1 <= len(out.tried) <= refine_mod.MAX_TRIALS
-    assert best_trial(study) is None  # nothing feasible to export as tuned
+    assert best_feasible(study.trials) is None  # nothing feasible to export as tuned
 
 
-def test_the_refined_export_is_never_worse_and_is_feasible(tmp_path, monkeypatch):
+def test_the_refined_export_is_never_worse_and_is_feasible(tmp_path, monkeypatch, search_model):
     monkeypatch.setattr(refine_mod, "MAX_ITER", 8)
     lines = []
     res = run_search(SearchConfig(scenarios=(2,), trials=12, seed=3, refine=1, refine_time=600.0,
                                   storage=f"journal:{tmp_path / 'j.log'}", export=str(tmp_path / "g.yaml"),
                                   progress=False), log=lines.append)
     trials = res.study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
-    searched = [t for t in trials if t.user_attrs.get("source") != "refine" and feasible(t)]
+    searched = [t for t in trials if t.user_attrs.get("source") != "refine"]
     refined = [t for t in trials if t.user_attrs.get("source") == "refine"]
-    search_best = min(searched, key=lambda t: t.values[0])
+    search_best = best_feasible(searched)
     assert refined and all(t.user_attrs["refined_from"] == search_best.number for t in refined)
     assert any(ln.startswith(f"refine from trial {search_best.number}") for ln in lines)
     assert res.export_path == tmp_path / "g.yaml"  # the tuned name: feasible in the trial and in the replay
     gf = load_gains(res.export_path)
     exported = res.study.trials[gf.tuned["trial"]]
-    assert feasible(exported) and gf.tuned["meets_requirements"]
+    assert _feasible(exported) and gf.tuned["meets_requirements"]
     assert gf.tuned["value"] <= search_best.values[0]
     # 12 trials leave the search far from any optimum: 8 IPOPT iterations beat it, and that trial is the export
     assert exported.user_attrs.get("source") == "refine" and gf.tuned["value"] < search_best.values[0]
     # the export comes after the refinement: it is the best of everything feasible, refined trials included
-    assert gf.tuned["value"] == min(t.values[0] for t in trials if feasible(t))
+    assert gf.tuned["value"] == best_feasible(trials).values[0]
     assert gf.gains == params_to_gains("bsmc", exported.params)
 
 

@@ -14,6 +14,7 @@ import optuna
 import pytest
 import yaml
 from optuna.trial import TrialState
+from oracles import is_feasible, named
 
 from tuning.requirements import (
     TUNER_MARGIN,
@@ -43,15 +44,6 @@ def load(url, name):
 
 def complete(study):
     return study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
-
-
-def named(t):
-    """The trial's constraints by name (s2_rms_1, ...), without the unnamed list copy."""
-    return {k: v for k, v in t.constraints.items() if not k.isdigit()}
-
-
-def is_feasible(t):
-    return bool(named(t)) and all(v <= 0.0 for v in named(t).values())
 
 
 def read_tuned(path):

@@ -6,9 +6,9 @@ import sys
 import numpy as np
 import pandas as pd
 import pytest
+from checks import assert_png
 
 from controllers.bsmc import BSMCGains
-from controllers.closed_loop import ClosedLoop
 from controllers.pd import PDGains
 from model.dae import c_compiler_available
 from model.scenarios import get_scenario
@@ -71,11 +71,11 @@ def test_ad_matches_central_differences(controller, sens):
     assert not panels_ok[0].all()
 
 
-def test_rms_is_the_requirement_metric(sens):
+def test_rms_is_the_requirement_metric(sens, loops):
     """The integral RMS after 1 s is what the tuner reads on its 1 ms grid (tuning.requirements `rms`)."""
     for controller in ("pd", "bsmc"):
         s, y0, _, _ = sens(controller)
-        tracked = ClosedLoop(controller).run(scenario=2, track=True).rms_late
+        tracked = loops[controller].run(scenario=2, track=True).rms_late
         np.testing.assert_allclose(y0[1:], tracked, rtol=1e-3)
 
 
@@ -160,7 +160,7 @@ def test_cli_writes_tables_and_figure(tmp_path, capsys):
     assert df["agrees"].all()
     md = (out / "pd-s1-default_gains.md").read_text()
     assert "| d cost AD [rad^2 s] |" in md and "d rms_1 FD [mrad]" in md
-    assert (out / "pd-s1-default_gains.png").stat().st_size > 10_000
+    assert_png(out / "pd-s1-default_gains.png")
 
 
 @pytest.mark.parametrize("argv", [
@@ -174,16 +174,18 @@ def test_bad_input_exits_2_and_creates_nothing(argv, tmp_path, capsys):
     argv = [str(paths.get(a, a)) for a in argv]
     out = tmp_path / "out"
     assert run_cli(main, argv + ["--out", str(out)]) == 2
-    err = capsys.readouterr().err.strip()
-    assert err.startswith("error:") and "\n" not in err
+    err = capsys.readouterr().err
+    assert err.startswith("error:") and err.count("\n") == 1, err  # one line
     assert not out.exists()
 
 
 @pytest.mark.parametrize("argv", [["--scenario", "5"], ["--controller", "lqr"]])
-def test_unknown_choices_exit_2(argv, tmp_path):
-    with pytest.raises(SystemExit) as exc:
+def test_unknown_choices_exit_2(argv, tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:  # argparse's exit, as `python -m` would end
         main(argv + ["--out", str(tmp_path / "out")])
     assert exc.value.code == 2 and not (tmp_path / "out").exists()
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "error:" in err and argv[0] in err, err  # one line naming the option
 
 
 def test_bsmc_paper_gains_command(tmp_path, cli_env):
