@@ -1,4 +1,5 @@
-"""The workbench against multibody engines nobody here wrote (studies/crosscheck.py, docs/crosscheck.md).
+"""The workbench against multibody engines nobody here wrote (studies/crosscheck.py, the engine models in
+studies/baselines/pinocchio_delta.py and mujoco_delta.py, docs/crosscheck.md).
 
 Pinocchio (hard forearm constraints) must agree to 1e-9 rad (it reaches 1e-12); MuJoCo's soft constraints
 must show a deviation that falls as dt^2 (observed order >= 1.8 from dt and dt / 2). Each engine's tests skip,
@@ -6,6 +7,9 @@ saying so, when its package (the crosscheck extra) is not installed.
 """
 
 from __future__ import annotations
+
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -124,12 +128,26 @@ def test_command_prints_the_table(pinocchio_engine, capsys):
 
 
 def test_command_names_the_extra_when_an_engine_is_missing(monkeypatch, capsys):
-    monkeypatch.setattr(xc, "available", lambda engine: False)
+    # None in sys.modules makes `import mujoco` fail as if it were not installed, for the command and the models
+    for module in xc.MODULES.values():
+        monkeypatch.setitem(sys.modules, module, None)
     assert xc.main([]) == 2
     err = capsys.readouterr().err
     assert "not installed" in err and xc.INSTALL_HINT in err
     with pytest.raises(xc.EngineMissing, match="crosscheck"):
         xc.require("mujoco")
+    with pytest.raises(xc.EngineMissing, match="'pin'"):
+        xc.PinocchioDelta()
+
+
+def test_the_engines_stay_optional_to_import(cli_env):
+    """The command and the engine models import without Pinocchio, MuJoCo or SciPy (they load them lazily)."""
+    code = ("import sys\n"
+            "for m in ('pinocchio', 'mujoco', 'scipy'):\n"
+            "    sys.modules[m] = None\n"
+            "import studies.baselines.mujoco_delta, studies.baselines.pinocchio_delta, studies.crosscheck\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=cli_env, timeout=120)
+    assert r.returncode == 0, r.stderr
 
 
 def test_command_refuses_bad_steps_in_one_line():

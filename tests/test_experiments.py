@@ -1,5 +1,8 @@
 """studies.experiments: each experiment runs at tiny sizes and prints its table (no timing is asserted)."""
 
+import subprocess
+import sys
+
 import pytest
 
 from studies.experiments import EXPERIMENTS, main, selected
@@ -50,3 +53,12 @@ def test_bad_counts_exit_2(capsys):
     assert run_cli(main, ["batching", "--repeat", "0"]) == 2
     assert run_cli(main, ["journal", "--trials", "1"]) == 2
     assert "--trials" in capsys.readouterr().err
+
+
+def test_module_command_exits_2_in_one_line(cli_env):
+    """`python -m studies.experiments` (the package's __main__) maps bad input to exit 2 and one line."""
+    r = subprocess.run([sys.executable, "-m", "studies.experiments", "batching", "--repeat", "0"], capture_output=True,
+                       text=True, env=cli_env, timeout=120)
+    assert r.returncode == 2, r.stderr
+    assert r.stderr.strip() == "error: --repeat: expected at least 1, got 0"
+    assert r.stdout == ""
