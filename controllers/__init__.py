@@ -1,16 +1,23 @@
-"""Control laws as CasADi Functions, the closed loop and its metrics."""
+"""Control laws as CasADi Functions, the closed loop and its metrics.
+
+Each law's file registers it (`class X(Controller, register=True)`); importing the files here, in this
+order, fills `CONTROLLERS` in the order of the tables and figures (pd, bsp, bsmc, bsmc-lyap, ctc, stsmc).
+"""
 
 from model.errors import InputError
 
-from .base import Controller, Gains, GainsError
+from .base import CONTROLLERS, Controller, Gains, GainsError
+
+# isort: off
+# registration order is import order: keep it, not the alphabet
+from .pd import PD, PDGains
+from .bsp import Backstepping, BSPGains
 from .bsmc import BSMC, BSMCGains
 from .bsmc_lyap import BSMCLyap
-from .bsp import Backstepping, BSPGains
 from .ctc import CTC, CTCGains
-from .pd import PD, PDGains
 from .stsmc import STSMC, STSMCGains
 
-CONTROLLERS: dict[str, type[Controller]] = {c.name: c for c in (PD, Backstepping, BSMC, BSMCLyap, CTC, STSMC)}
+# isort: on
 
 
 def get_controller(name: str) -> type[Controller]:

@@ -4,7 +4,10 @@ A law is a CasADi Function `law(t, theta, dtheta, k) -> tau` built on the
 controller's own nominal model and reference: it sees only measured joint
 angles and velocities (docs/conventions.md); k is the gain vector from
 `Gains.vector()`. Adding a controller means adding one file that subclasses
-`Controller` and registering it in `controllers/__init__.py`.
+`Controller` with `register=True` and sets, besides its law, what the tables, figures
+and the tuner look up: `label`, `search_space` and `units` (checked when the class
+is defined); `controllers/__init__.py` imports the file, and its import order is the
+order of `CONTROLLERS`.
 
 A law may have states of its own (an integral, a filter): it sets `n_state` > 0,
 reads them as `s["xc"]` in `torque` and gives their derivative in `state_rhs`.
@@ -19,7 +22,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, fields
+from types import MappingProxyType
 from typing import Any, ClassVar
 
 import casadi as ca
@@ -38,7 +43,8 @@ class GainsError(InputError):
 class Gains:
     """Diagonal gain matrices as (3,) tuples, one entry per joint, plus scalar options.
 
-    Subclasses list the diagonal fields in `diagonal` and scalar fields in `scalars`.
+    Subclasses list the diagonal fields in `diagonal` and scalar fields in `scalars`. Their units are
+    the controller's `units` (one gains class can serve laws where a gain means something else).
     """
 
     diagonal: ClassVar[tuple[str, ...]] = ()
@@ -115,14 +121,82 @@ class Gains:
         return dataclasses.replace(self, **changes)
 
 
+# name -> class, in registration order (the import order of controllers/__init__.py): the order of tables and figures
+CONTROLLERS: dict[str, type[Controller]] = {}
+
+
 class Controller:
     """One control law. Subclasses set `name`, `gains_cls` and implement `torque`; a law with states
-    also sets `n_state` and implements `state_rhs`."""
+    also sets `n_state` and implements `state_rhs`.
+
+    `class X(Controller, register=True)` also enters the law in `CONTROLLERS` (so the commands, the
+    tables and the tuner know it) after checking what they look up: `label`, `search_space`, `units`.
+    A law defined without it (a test's throwaway) needs none of them and is registered nowhere."""
 
     name: ClassVar[str]
     gains_cls: ClassVar[type[Gains]]
     description: ClassVar[str] = ""
     n_state: ClassVar[int] = 0  # controller states xc, integrated with the plant; 0: a static law
+    label: ClassVar[str]  # the human name in tables and figures
+    # diagonal gain -> (low, high): log-uniform, the same range on each joint; scalars are not tuned
+    search_space: ClassVar[Mapping[str, tuple[float, float]]]
+    units: ClassVar[Mapping[str, str]]  # every gain, diagonal and scalar -> its unit
+
+    def __init_subclass__(cls, register: bool = False, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        if register:
+            cls.check_catalog()
+            # read-only copies: a law sharing another's space (bsmc-lyap) cannot change it by accident
+            cls.search_space = MappingProxyType({g: (float(lo), float(hi)) for g, (lo, hi) in cls.search_space.items()})
+            cls.units = MappingProxyType(dict(cls.units))
+            CONTROLLERS[cls.name] = cls
+
+    @classmethod
+    def check_catalog(cls) -> None:
+        """Raise TypeError unless the class can be registered: a new name, a label, a positive range with
+        low < high around the default for every diagonal gain, a unit for every gain."""
+        where = cls.__qualname__
+        for attr in ("name", "gains_cls", "label", "search_space", "units"):
+            if not hasattr(cls, attr):
+                raise TypeError(f"{where}: sets no {attr}")
+        if not (isinstance(cls.name, str) and cls.name):
+            raise TypeError(f"{where}: name must be a non-empty string, got {cls.name!r}")
+        if cls.name in CONTROLLERS:
+            raise TypeError(f"{where}: name {cls.name!r} is taken by {CONTROLLERS[cls.name].__qualname__}")
+        where = f"{where} ({cls.name!r})"
+        if not (isinstance(cls.gains_cls, type) and issubclass(cls.gains_cls, Gains)):
+            raise TypeError(f"{where}: gains_cls must be a Gains subclass, got {cls.gains_cls!r}")
+        if not (isinstance(cls.label, str) and cls.label.strip()):
+            raise TypeError(f"{where}: label must be a non-empty string, got {cls.label!r}")
+        for attr in ("search_space", "units"):
+            if not isinstance(getattr(cls, attr), Mapping):
+                raise TypeError(f"{where}: {attr} must be a mapping of gain names, got {getattr(cls, attr)!r}")
+        diagonal, gains = cls.gains_cls.diagonal, cls.gains_cls.diagonal + cls.gains_cls.scalars
+        for g in diagonal:
+            if g not in cls.search_space:
+                raise TypeError(f"{where}: search_space has no range for gain {g!r}")
+        for g in cls.search_space:
+            if g not in diagonal:  # a scalar would be drawn once per joint: not supported
+                raise TypeError(f"{where}: search_space: {g!r} is not a diagonal gain (expected {', '.join(diagonal)})")
+        for g in gains:
+            unit = cls.units.get(g)
+            if not (isinstance(unit, str) and unit.strip()):
+                raise TypeError(f"{where}: units has no unit for gain {g!r}")
+        for g in cls.units:
+            if g not in gains:
+                raise TypeError(f"{where}: units: unknown gain {g!r} (expected {', '.join(gains)})")
+        defaults = cls.default_gains()
+        for g in diagonal:
+            try:
+                lo, hi = (float(v) for v in cls.search_space[g])
+            except (TypeError, ValueError):
+                raise TypeError(f"{where}: search_space[{g!r}]: expected (low, high), got "
+                                f"{cls.search_space[g]!r}") from None
+            if not (math.isfinite(lo) and math.isfinite(hi) and 0.0 < lo < hi):
+                raise TypeError(f"{where}: search_space[{g!r}]: expected finite 0 < low < high, got ({lo}, {hi})")
+            for j, v in enumerate(getattr(defaults, g)):
+                if not lo <= v <= hi:
+                    raise TypeError(f"{where}: default {g}[joint {j + 1}] = {v} outside [{lo}, {hi}]")
 
     def __init__(self, robot: DeltaRobot, reference: Reference) -> None:
         self.robot = robot  # the controller's nominal model

@@ -26,14 +26,17 @@ class CTCGains(Gains):
     0.121, 0.555, 0.626 s, with tau_cmd(0) = (-241, 48, 60) N m."""
 
     diagonal: ClassVar[tuple[str, ...]] = ("kp", "kd")
-    kp: tuple[float, float, float] = (4096.0, 169.0, 169.0)  # 1/s^2 (it multiplies e1 inside Mbar)
-    kd: tuple[float, float, float] = (128.0, 26.0, 26.0)  # 1/s
+    kp: tuple[float, float, float] = (4096.0, 169.0, 169.0)
+    kd: tuple[float, float, float] = (128.0, 26.0, 26.0)
 
 
-class CTC(Controller):
+class CTC(Controller, register=True):
     name = "ctc"
     gains_cls = CTCGains
     description = "computed torque (feedback linearisation with a PD outer loop)"
+    label = "Computed torque"
+    search_space = {"kp": (10.0, 1e5), "kd": (1.0, 1e3)}
+    units = {"kp": "1/s^2", "kd": "1/s"}  # they act inside Mbar: v = theta_d'' - kd e1' - kp e1 in rad/s^2
 
     def torque(self, s, k):
         v = s["ddtheta_d"] - k["kd"] * s["de1"] - k["kp"] * s["e1"]

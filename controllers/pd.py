@@ -17,14 +17,17 @@ class PDGains(Gains):
     """Not in the paper: chosen so that scenario 1 converges in about 0.9 s on every joint
     (measured 0.91, 0.88, 0.98 s; README, "Default gains")."""
 
-    kp: tuple[float, float, float] = (600.0, 600.0, 600.0)  # N m / rad
-    kd: tuple[float, float, float] = (100.0, 100.0, 100.0)  # N m s / rad
+    kp: tuple[float, float, float] = (600.0, 600.0, 600.0)
+    kd: tuple[float, float, float] = (100.0, 100.0, 100.0)
 
 
-class PD(Controller):
+class PD(Controller, register=True):
     name = "pd"
     gains_cls = PDGains
     description = "classical PD with gravity compensation"
+    label = "PD"
+    search_space = {"kp": (10.0, 1e4), "kd": (1.0, 1e3)}
+    units = {"kp": "N m/rad", "kd": "N m s/rad"}  # tau [N m] from e1 [rad] and e1' [rad/s] directly
 
     def __init__(self, robot, reference, gravity_compensation: bool = True) -> None:
         self.gravity_compensation = bool(gravity_compensation)

@@ -60,10 +60,10 @@ class STSMCGains(Gains):
 
     diagonal: ClassVar[tuple[str, ...]] = ("lam", "k1", "k2")
     scalars: ClassVar[tuple[str, ...]] = ("eps",)
-    lam: tuple[float, float, float] = (60.0, 10.0, 10.0)  # 1/s, the surface s = e1' + lam e1
-    k1: tuple[float, float, float] = (200.0, 20.0, 20.0)  # (rad/s)^(1/2) / s
-    k2: tuple[float, float, float] = (200.0, 200.0, 200.0)  # rad/s^3
-    eps: float = 1e-2  # rad/s, width of the smoothed sign (not tuned)
+    lam: tuple[float, float, float] = (60.0, 10.0, 10.0)  # the surface s = e1' + lam e1
+    k1: tuple[float, float, float] = (200.0, 20.0, 20.0)
+    k2: tuple[float, float, float] = (200.0, 200.0, 200.0)
+    eps: float = 1e-2  # width of the smoothed sign (not tuned)
 
 
 def sliding_variable(s, k):
@@ -80,10 +80,15 @@ def smooth_sqrt_sign(x, eps):
     return x / ca.sqrt(ca.sqrt(x * x + eps * eps))
 
 
-class STSMC(Controller):
+class STSMC(Controller, register=True):
     name = "stsmc"
     gains_cls = STSMCGains
     description = "super-twisting sliding mode on s = e1' + Lambda e1"
+    label = "Super-twisting SMC"
+    # k2 from 20 rad/s^3: above the scenario-2 bound L = 15 of the perturbation's rate (STSMCGains)
+    search_space = {"lam": (0.5, 300.0), "k1": (1.0, 1e3), "k2": (20.0, 1e4)}
+    # s in rad/s; u = -k1 |s|^(1/2) sign(s) + v in rad/s^2 (inside Mbar), v' = -k2 sign(s)
+    units = {"lam": "1/s", "k1": "(rad/s)^(1/2)/s", "k2": "rad/s^3", "eps": "rad/s"}
     n_state = 3  # v, the super-twisting integral (rad/s^2)
 
     def torque(self, s, k):

@@ -18,8 +18,7 @@ from tuning.tables import format_table, to_markdown
 
 from .plots import plt, save
 
-LABELS = {"pd": "PD", "bsp": "Backstepping", "bsmc": "BSMC (eq. 36)", "bsmc-lyap": "BSMC, Lyapunov variant",
-          "ctc": "Computed torque", "stsmc": "Super-twisting SMC"}
+LABELS = {name: c.label for name, c in CONTROLLERS.items()}  # each controller's own (controllers/*.py)
 STYLE = {"pd": ":", "bsp": "-.", "bsmc": "-", "bsmc-lyap": "--", "ctc": (0, (1, 1)), "stsmc": (0, (5, 1, 1, 1))}
 PAPER_CONVERGENCE = {  # s, as the paper states them (Sec. 4)
     "pd": ("about 0.9", "about 0.9", "about 0.9"),

@@ -62,13 +62,12 @@ def random_points(loop, n=8, seed=0):
 
 
 @pytest.mark.parametrize("name", NAMES)
-def test_law_sees_only_the_measurements_and_its_own_model(name, loops):
-    from controllers.closed_loop import ClosedLoop
+def test_law_sees_only_the_measurements_and_its_own_model(name, loops, closed_loop):
     from model.scenarios import get_scenario
 
     nominal = loops[name]  # plant = controller model = the paper's
-    heavy = ClosedLoop(name, params=HEAVY, nominal=DeltaParams())  # same controller model, another plant
-    wrong = ClosedLoop(name, params=HEAVY, nominal=HEAVY)  # the controller given the heavy model
+    heavy = closed_loop(name, params=HEAVY, nominal=DeltaParams())  # same controller model, another plant
+    wrong = closed_loop(name, params=HEAVY, nominal=HEAVY)  # the controller given the heavy model
     cls = CONTROLLERS[name]
     for loop in (nominal, heavy):
         law = loop.law.law
@@ -126,11 +125,117 @@ def test_pd_from_the_reference_stays_close(loops):
     assert 1e-5 < np.max(np.abs(res.err)) < 5e-3
 
 
+# Worst joint's RMS error after 1 s on the circle, scenario 2, 3 s, default gains, as measured [mrad]:
+# pd 0.40, bsp 5.15, bsmc 0.75, bsmc-lyap 0.75, ctc 6.15, stsmc 0.020. The bound is each law's own, 1.5 x that.
+CIRCLE_RMS = {"pd": 0.40e-3, "bsp": 5.15e-3, "bsmc": 0.75e-3, "bsmc-lyap": 0.75e-3, "ctc": 6.15e-3, "stsmc": 0.020e-3}
+
+
+def test_circle_bounds_cover_every_controller():
+    assert set(CIRCLE_RMS) == set(NAMES)
+
+
 @pytest.mark.parametrize("name", NAMES)
-def test_every_controller_runs_on_the_circle(name):
-    from controllers.closed_loop import ClosedLoop
+def test_every_controller_runs_on_the_circle(name, closed_loop):
     from model.scenarios import LoopSettings
 
-    res = ClosedLoop(name, LoopSettings(trajectory="circle")).run(scenario=2, duration=3.0, dt=1e-2)
-    m = res.metrics()
-    assert np.all(np.isfinite(res.theta)) and m["rms_err_after_1s"].max() < 1e-2
+    res = closed_loop(name, LoopSettings(trajectory="circle")).run(scenario=2, duration=3.0, dt=1e-2)
+    rms = res.metrics()["rms_err_after_1s"].max()
+    assert np.all(np.isfinite(res.theta))
+    assert rms < 1.5 * CIRCLE_RMS[name], f"{name}: {1e3 * rms:.3g} mrad"
+
+
+# ------------------------------------------------------------------ what the tables, figures and tuner look up
+def test_registry_order_is_the_tables_order():
+    assert NAMES == ["pd", "bsp", "bsmc", "bsmc-lyap", "ctc", "stsmc"]
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_label_units_and_ranges(name):
+    from tuning.space import SPACES
+
+    cls = CONTROLLERS[name]
+    assert isinstance(cls.label, str) and cls.label.strip()
+    gains = cls.gains_cls.diagonal + cls.gains_cls.scalars
+    assert set(cls.units) == set(gains) and all(isinstance(cls.units[g], str) and cls.units[g] for g in gains)
+    assert set(cls.search_space) == set(cls.gains_cls.diagonal)  # every diagonal gain is tuned, no scalar is
+    assert SPACES[name] == dict(cls.search_space)
+    d = cls.default_gains()
+    for g, (lo, hi) in cls.search_space.items():
+        assert 0.0 < lo < hi < math.inf
+        assert all(lo <= v <= hi for v in getattr(d, g)), (g, getattr(d, g))
+
+
+@pytest.fixture
+def toy_slot(monkeypatch):
+    """CONTROLLERS without "toy" after the test, whatever the test registered under it: setitem's undo deletes a
+    key that was absent, and the placeholder goes at once so that a class can register itself there."""
+    monkeypatch.setitem(CONTROLLERS, "toy", None)
+    del CONTROLLERS["toy"]
+    return "toy"
+
+
+def toy_gains():
+    from dataclasses import dataclass
+    from typing import ClassVar
+
+    from controllers import Gains
+
+    @dataclass(frozen=True)
+    class ToyGains(Gains):
+        diagonal: ClassVar[tuple[str, ...]] = ("kp",)
+        scalars: ClassVar[tuple[str, ...]] = ("soft",)
+        kp: tuple[float, float, float] = (5.0, 5.0, 5.0)
+        soft: float = 0.5
+
+    return ToyGains
+
+
+def toy_class(gains_cls, **changes):
+    """A P law with gravity compensation, defined as a controller file would define it; changes replace or (None)
+    drop its class attributes."""
+    import types
+
+    from controllers import Controller
+
+    attrs = {"name": "toy", "gains_cls": gains_cls, "label": "Toy P", "search_space": {"kp": (1.0, 100.0)},
+             "units": {"kp": "N m/rad", "soft": "rad"},
+             "torque": lambda self, s, k: -k["kp"] * s["e1"] + s["gbar"]}
+    attrs.update(changes)
+    attrs = {a: v for a, v in attrs.items() if v is not None}
+    return types.new_class("Toy", (Controller,), {"register": True}, lambda ns: ns.update(attrs))
+
+
+def test_a_new_controller_file_is_all_it_takes(toy_slot):
+    import optuna
+
+    from controllers import get_controller
+    from tuning.space import SPACES, gains_to_params, params_to_gains, suggest
+
+    assert toy_slot not in CONTROLLERS
+    toy = toy_class(toy_gains())
+    assert get_controller("toy") is toy and list(CONTROLLERS)[-1] == "toy"
+    assert SPACES["toy"] == {"kp": (1.0, 100.0)}
+    params = {"kp_1": 2.0, "kp_2": 30.0, "kp_3": 99.0}
+    g = suggest(optuna.trial.FixedTrial(params), "toy")
+    assert isinstance(g, toy.gains_cls) and g.kp == (2.0, 30.0, 99.0) and g.soft == 0.5
+    assert gains_to_params("toy", g) == params and params_to_gains("toy", params) == g
+
+
+@pytest.mark.parametrize("changes, needle", [
+    ({"label": None}, "sets no label"),
+    ({"label": " "}, "label must be a non-empty string"),
+    ({"search_space": {}}, "no range for gain 'kp'"),
+    ({"search_space": {"kp": (1.0, 100.0), "soft": (0.1, 1.0)}}, "'soft' is not a diagonal gain"),
+    ({"search_space": {"kp": (100.0, 1.0)}}, r"expected finite 0 < low < high, got \(100.0, 1.0\)"),
+    ({"search_space": {"kp": (0.0, 100.0)}}, "expected finite 0 < low < high"),
+    ({"search_space": {"kp": (1.0, 4.0)}}, r"default kp\[joint 1\] = 5.0 outside \[1.0, 4.0\]"),
+    ({"units": {"kp": "N m/rad"}}, "no unit for gain 'soft'"),
+    ({"units": {"kp": "N m/rad", "soft": "rad", "kd": "N m s/rad"}}, "units: unknown gain 'kd'"),
+    ({"name": "pd"}, "name 'pd' is taken by PD"),
+], ids=["no-label", "blank-label", "missing-range", "scalar-range", "low-above-high", "zero-low",
+        "default-outside", "missing-unit", "unknown-unit", "taken-name"])
+def test_a_controller_file_with_a_gap_is_refused(toy_slot, changes, needle):
+    before = dict(CONTROLLERS)
+    with pytest.raises(TypeError, match=needle):
+        toy_class(toy_gains(), **changes)
+    assert CONTROLLERS == before  # nothing registered

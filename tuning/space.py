@@ -1,26 +1,36 @@
 """Search spaces: one log-uniform range per diagonal gain entry, per controller.
 
-Every range contains the controller's default gains (the paper's, for BSMC);
-the boundary width phi of the BSMC laws and the sign smoothing eps of STSMC are
-not tuned.
+Each controller's file states its ranges (`Controller.search_space`, the same range for the three
+joints), and registering it checks that they contain its default gains (the paper's, for BSMC); the
+scalar gains (the boundary width phi of the BSMC laws, the sign smoothing eps of STSMC) are not tuned.
 """
 
 from __future__ import annotations
 
+from collections.abc import Iterator, Mapping
 from typing import Any
 
-from controllers import Gains, get_controller
+from controllers import CONTROLLERS, Gains, get_controller
 
-# gain name -> (low, high), the same range for the three joints
-SPACES: dict[str, dict[str, tuple[float, float]]] = {
-    "pd": {"kp": (10.0, 1e4), "kd": (1.0, 1e3)},
-    "bsp": {"c1": (0.5, 200.0), "c2": (0.5, 200.0)},
-    "bsmc": {"mu": (0.1, 100.0), "eta": (1.0, 5e3), "c1": (0.5, 200.0), "c2": (0.01, 50.0)},
-    "bsmc-lyap": {"mu": (0.1, 100.0), "eta": (1.0, 5e3), "c1": (0.5, 200.0), "c2": (0.01, 50.0)},
-    "ctc": {"kp": (10.0, 1e5), "kd": (1.0, 1e3)},  # 1/s^2, 1/s (inside Mbar)
-    # k2 from 20 rad/s^3: above the scenario-2 bound L = 15 of the perturbation's rate (controllers/stsmc.py)
-    "stsmc": {"lam": (0.5, 300.0), "k1": (1.0, 1e3), "k2": (20.0, 1e4)},
-}
+
+class _Spaces(Mapping[str, dict[str, tuple[float, float]]]):
+    """controller name -> {gain: (low, high)}, read from the registered classes at each look-up, so a law
+    registered later (a test's) is tunable too; an unknown name is a KeyError."""
+
+    def __getitem__(self, name: str) -> dict[str, tuple[float, float]]:
+        return dict(CONTROLLERS[name].search_space)
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(CONTROLLERS)
+
+    def __len__(self) -> int:
+        return len(CONTROLLERS)
+
+    def __repr__(self) -> str:
+        return repr(dict(self))
+
+
+SPACES: Mapping[str, dict[str, tuple[float, float]]] = _Spaces()
 
 
 def param_name(gain: str, joint: int) -> str:
