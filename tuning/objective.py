@@ -124,10 +124,14 @@ class Objective:
         return state
 
     # ---------------------------------------------------------------- setup
+    def loop_settings(self, sc: Scenario) -> LoopSettings:
+        """The scenario's settings (sampling, soft start) with the study's formulation and trajectory."""
+        return sc.settings.replace(formulation=self.formulation, trajectory=self.trajectory).resolved()
+
     def loop(self, sc: Scenario) -> ClosedLoop:
-        """The loop for the scenario's settings (sampling, soft start) with the study's formulation and
-        trajectory: one per distinct settings, built on first use (or reused from this thread's earlier jobs)."""
-        settings = sc.settings.replace(formulation=self.formulation, trajectory=self.trajectory)
+        """The loop for `loop_settings(sc)`: one per distinct settings, built on first use (or reused from this
+        thread's earlier jobs)."""
+        settings = self.loop_settings(sc)
         if settings not in self._loops:
             self._loops[settings] = shared_loop(self.controller, settings, self.params)
         return self._loops[settings]

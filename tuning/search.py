@@ -28,14 +28,13 @@ import pandas as pd
 from optuna.trial import TrialState
 from tqdm import tqdm
 
-from controllers import CONTROLLERS
 from controllers.closed_loop import SimulationError
-from model.dae import FORMULATIONS
 from model.errors import InputError
 
-from .cli import ArgumentParser, add_run_options, drive_overrides, parse_scenario, run_cli
-from .objective import COSTS, Objective
+from .cli import ArgumentParser, run_cli
+from .objective import Objective
 from .paths import check_output_file
+from .problem import Problem, ProblemError, add_problem_options, flag_of, problem_from_args
 from .refine import check_refine, refine_search  # --refine
 from .requirements import EXAMPLE, Requirement, load_requirements, parse_requirement
 from .space import SPACES, gains_to_params, params_to_gains
@@ -46,9 +45,7 @@ from .study import (
     SAMPLERS,
     GracefulStop,
     best_trial,
-    config,
     counts,
-    default_study_name,
     export,
     feasible,
     least_violating,
@@ -96,6 +93,11 @@ class SearchConfig:
     progress: bool = True  # a progress bar on stderr
     refine: int = 0  # --refine: IPOPT from the best N feasible trials after the search (0: off; tuning/refine.py)
     refine_time: float | None = None  # s, the refinement's budget (None: as long as the search's trials took)
+    duration: float = 10.0  # s, the horizon of every run
+    # the problem's own seeds (None: `seed`, else 0); `seed` itself is the sampler's
+    disturbance_seed: int | None = None
+    robust_seed: int | None = None
+    given: Problem | None = None  # the Problem itself (a command parsed it): wins over the fields above
 
     def validate(self) -> None:
         """Everything that can be checked before anything is created; ValueError names the flag."""
@@ -110,27 +112,48 @@ class SearchConfig:
                              f"{self.grace}")
         if self.timeout is not None and not self.timeout > 0:
             raise InputError(f"--timeout: expected a positive number of seconds, got {self.timeout}")
-        if self.multi_objective and self.sampler_name not in MULTI_OBJECTIVE:
-            raise InputError(f"--multi-objective: sampler {self.sampler_name!r} is single-objective only "
-                             f"(use one of {', '.join(MULTI_OBJECTIVE)})")
+        check_sampler(self.sampler_name, self.multi_objective)
         if self.multi_objective and len(set(self.scenarios)) < 2:
             raise InputError("--multi-objective: needs two or more scenarios, one objective each")
         check_refine(self.refine, self.scenarios, self.multi_objective, self.robust, self.drive,  # --refine
                      self.refine_time, self.timeout)
         check_storage(self.storage)
+        self.problem()  # every field of what a trial scores
 
     @property
     def sampler_name(self) -> str:
-        return self.sampler or ("nsga2" if self.multi_objective else "tpe")
+        return sampler_name(self.sampler, self.multi_objective)
+
+    def problem(self) -> Problem:
+        """What a trial scores (tuning/problem.py): the one place the config, the name and the export come from."""
+        if self.given is not None:
+            return self.given
+        seed = self.seed or 0
+        try:
+            return Problem(
+                controller=self.controller, scenarios=tuple(self.scenarios), cost=self.cost,
+                effort_weight=self.effort_weight, multi_objective=self.multi_objective,
+                requirements=tuple(self.requirements), max_torque=self.max_torque, trajectory=self.trajectory,
+                start=self.start, duration=self.duration, disturbance=self.disturbance,
+                disturbance_scale=self.disturbance_scale,
+                disturbance_seed=seed if self.disturbance_seed is None else self.disturbance_seed,
+                formulation=self.formulation, drive=dict(self.drive), robust=self.robust,
+                robust_cvar=self.robust_cvar, robust_seed=seed if self.robust_seed is None else self.robust_seed)
+        except ProblemError as exc:  # this config speaks the command line
+            raise InputError(f"{flag_of(Problem, exc.field)}: {exc.detail}") from None
 
     def objective(self) -> Objective:
-        return Objective(
-            self.controller, tuple(dict.fromkeys(self.scenarios)), self.cost, self.effort_weight, self.trajectory,
-            self.start, self.disturbance, seed=self.seed or 0, max_torque=self.max_torque,
-            requirements=tuple(self.requirements), disturbance_scale=self.disturbance_scale,
-            formulation=self.formulation, drive=dict(self.drive), robust=self.robust, robust_cvar=self.robust_cvar,
-            robust_seed=self.seed or 0,
-        )
+        return self.problem().objective()
+
+
+def sampler_name(sampler: str | None, multi_objective: bool) -> str:
+    return sampler or ("nsga2" if multi_objective else "tpe")
+
+
+def check_sampler(name: str, multi_objective: bool) -> None:
+    if multi_objective and name not in MULTI_OBJECTIVE:
+        raise InputError(f"--multi-objective: sampler {name!r} is single-objective only "
+                         f"(use one of {', '.join(MULTI_OBJECTIVE)})")
 
 
 def replay_violates(rows: list[dict] | None) -> bool:
@@ -191,7 +214,7 @@ def _open_or_create(cfg: SearchConfig, obj: Objective, name: str) -> tuple[optun
     being created this instant, so it gets --grace s to record its config before the check (a study from
     elsewhere, which has none, is then taken unchecked, as it always was)."""
     storage = open_storage(cfg.storage)
-    cc = config(obj, cfg.multi_objective)
+    cc = cfg.problem().config()
     baseline = gains_to_params(cfg.controller, obj.default_gains)
     try:
         study = optuna.load_study(study_name=name, storage=storage)
@@ -230,7 +253,7 @@ def run_search(cfg: SearchConfig, log: Callable[[str], None] = print, restore_si
     is False (the CLI keeps them, so that a late Ctrl-C while the process ends changes nothing)."""
     cfg.validate()
     obj = cfg.objective()
-    name = cfg.study or default_study_name(obj, cfg.multi_objective)
+    name = cfg.study or cfg.problem().study_name()
     export_path = Path(cfg.export) if cfg.export else Path("runs") / f"{name}.yaml"
     check_output_file(export_path, "--export")  # before any trial: a run must not end on an unwritable path
     check_output_file(infeasible_path(export_path), "--export")
@@ -325,7 +348,7 @@ def run_search(cfg: SearchConfig, log: Callable[[str], None] = print, restore_si
             # the replay decides too: gains the 1 ms replay finds violating never take the asked name
             meets = best is not None and not replay_violates(rows)
             path = export_path if meets else infeasible_path(export_path)
-            export(path, study, chosen, obj, cfg.storage,
+            export(path, study, chosen, cfg.problem(), cfg.storage,
                    requirements=plain(rows, f"trial {chosen.number}") if rows else tuner_rows(obj, chosen),
                    feasible=meets)
         return SearchResult(study, obj, best, closest, path, rows, interrupted, stop.aborted, wall, n_run, cfg,
@@ -391,11 +414,9 @@ def add_requirement_options(ap: ArgumentParser) -> None:
                    help="a YAML file 'require: [rms<=0.2mrad, ...]', repeatable")
 
 
-def build_parser() -> ArgumentParser:
+def build_parser(problem_cls: type[Problem] = Problem) -> ArgumentParser:
+    """The run options, then every field of `problem_cls` (tuning/problem.py) as its options."""
     ap = ArgumentParser(prog="python -m tuning.search", description=__doc__.splitlines()[0])
-    ap.add_argument("--controller", default="bsmc", choices=list(CONTROLLERS), help="controller to tune")
-    ap.add_argument("--scenario", type=parse_scenario, nargs="+", required=True, metavar="N",
-                    help="one or more of 1 (nominal), 2 (disturbed), 3 (drive limits), 4 (robust)")
     n = ap.add_mutually_exclusive_group()
     n.add_argument("--trials", type=int, default=200, metavar="N",
                    help="new trials this command runs, in total (0: export only; --refine adds its own trials)")
@@ -406,13 +427,9 @@ def build_parser() -> ArgumentParser:
                          "after them (the search then gets what --refine-time leaves, by default half)")
     ap.add_argument("--sampler", choices=SAMPLERS, default=None,
                     help="Optuna sampler (default tpe; nsga2 with --multi-objective)")
-    ap.add_argument("--cost", choices=COSTS, default="ise", help="tracking cost on e1")
-    ap.add_argument("--effort-weight", type=float, default=0.0, metavar="W",
-                    help="weight on control effort, normalised by the baseline's effort")
-    ap.add_argument("--max-torque", type=float, default=None, metavar="NM",
-                    help="peak |tau_cmd| limit in N m, replaces the peak requirement (default: the drive's tau_max "
-                         "where the scenario has one, else 1.002 x the baseline's peak per joint)")
-    ap.add_argument("--multi-objective", action="store_true", help="one objective per scenario (Pareto front)")
+    ap.add_argument("--seed", type=int, default=None,
+                    help="seed of the sampler, and of the random disturbance and the robust draws unless "
+                         "--disturbance-seed or --robust-seed says otherwise (default: none, and 0 for those two)")
     ap.add_argument("--storage", default=DEFAULT_STORAGE, metavar="URL",
                     help="Optuna storage: journal:PATH (a journal file, safe for several processes on one host), "
                          "sqlite:///PATH or postgresql://... (several hosts)")
@@ -421,18 +438,11 @@ def build_parser() -> ArgumentParser:
                     help="gains YAML to write (default runs/<study>.yaml; <name>.infeasible.yaml when no trial "
                          "meets the requirements)")
     ap.add_argument("--no-summary", action="store_true", help="skip the baseline-against-best replay table")
-    ap.add_argument("--robust", type=int, default=0, metavar="K",
-                    help="score each scenario by the mean over K random draws (payload, disturbance phase, noise "
-                         "seed); every draw must meet every requirement")
-    ap.add_argument("--robust-cvar", type=float, default=None, metavar="ALPHA",
-                    help="with --robust: the mean of the worst (1 - ALPHA) share of the draws (CVaR) instead")
     ap.add_argument("--workers", type=int, default=1, metavar="N",
                     help="worker processes on this machine (each its own integrator)")
     ap.add_argument("--heartbeat", type=float, default=2.0, metavar="S", help="seconds between worker heartbeats")
     ap.add_argument("--grace", type=float, default=10.0, metavar="S",
                     help="seconds without a heartbeat before a RUNNING trial counts as dead and is marked FAIL")
-    ap.add_argument("--formulation", default="ode", choices=sorted(FORMULATIONS),
-                    help="plant model: ode (reduced, p by closed-form FK, CVODES; fastest), reduced, lagrange")
     ap.add_argument("--refine", nargs="?", const=1, default=0, type=int, metavar="N",
                     help="after the search, refine the best N feasible trials with IPOPT on smooth forms of the cost "
                          "and requirements, each refined point a trial of the study (N = 1 without a number; "
@@ -441,21 +451,22 @@ def build_parser() -> ArgumentParser:
                     help="wall-time budget of --refine in seconds, building its model included (default: as long "
                          "as the search's trials took in this run; with --trials 0, the study's trials' durations; "
                          "never past --timeout; below 10 s nothing is refined)")
-    add_requirement_options(ap)
-    add_run_options(ap)
+    add_problem_options(ap, problem_cls)
     return ap
 
 
-def config_from_args(a) -> SearchConfig:
+def config_from_args(a, problem_cls: type[Problem] = Problem) -> SearchConfig:
+    check_sampler(sampler_name(a.sampler, a.multi_objective), a.multi_objective)  # the first thing it says
+    p = problem_from_args(a, problem_cls)
     return SearchConfig(
-        scenarios=tuple(a.scenario), controller=a.controller, trials=a.trials, total=a.total, timeout=a.timeout,
-        sampler=a.sampler, cost=a.cost, effort_weight=a.effort_weight, max_torque=a.max_torque,
-        requirements=parse_requirements(a.require, a.requirements), multi_objective=a.multi_objective,
-        storage=a.storage, study=a.study, export=a.export, summary=not a.no_summary, robust=a.robust,
-        robust_cvar=a.robust_cvar, workers=a.workers, heartbeat=a.heartbeat, grace=a.grace,
-        formulation=a.formulation, trajectory=a.trajectory, start=a.start, disturbance=a.disturbance, seed=a.seed,
-        disturbance_scale=a.disturbance_scale, drive=drive_overrides(a), refine=a.refine,
-        refine_time=a.refine_time,
+        scenarios=p.scenarios, controller=p.controller, trials=a.trials, total=a.total, timeout=a.timeout,
+        sampler=a.sampler, cost=p.cost, effort_weight=p.effort_weight, max_torque=p.max_torque,
+        requirements=p.requirements, multi_objective=p.multi_objective, storage=a.storage, study=a.study,
+        export=a.export, summary=not a.no_summary, robust=p.robust, robust_cvar=p.robust_cvar, workers=a.workers,
+        heartbeat=a.heartbeat, grace=a.grace, formulation=p.formulation, trajectory=p.trajectory, start=p.start,
+        disturbance=p.disturbance, seed=a.seed, disturbance_scale=p.disturbance_scale, drive=dict(p.drive),
+        refine=a.refine, refine_time=a.refine_time, duration=p.duration, disturbance_seed=p.disturbance_seed,
+        robust_seed=p.robust_seed, given=p,
     )
 
 

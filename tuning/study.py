@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import contextlib
-import dataclasses
-import hashlib
 import signal
 import sys
 import threading
@@ -22,7 +20,6 @@ from model.errors import InputError
 
 from .gains_io import GainsFile
 from .objective import Objective
-from .requirements import REQUIREMENT_RULES
 from .space import params_to_gains
 
 SAMPLERS = ("tpe", "cmaes", "random", "nsga2")
@@ -30,42 +27,18 @@ CONSTRAINT_AWARE = ("tpe", "nsga2")  # CMA-ES and random sample blind to constra
 MULTI_OBJECTIVE = ("tpe", "nsga2", "random")
 
 
-def default_study_name(obj: Objective, multi_objective: bool) -> str:
-    name = f"{obj.controller}-s{'-'.join(map(str, obj.scenarios))}-{obj.cost}"
-    if obj.effort_weight:
-        name += f"-w{obj.effort_weight:g}"
-    if obj.max_torque is not None:
-        name += f"-max{obj.max_torque:g}"
-    if obj.robust:
-        name += f"-robust{obj.robust}" + (f"-cvar{obj.robust_cvar:g}" if obj.robust_cvar is not None else "")
-    if obj.drive:
-        name += "-" + "-".join(f"{k}{v}" for k, v in sorted(obj.drive.items()))
-    if obj.disturbance_scale != 1.0:
-        name += f"-dscale{obj.disturbance_scale:g}"
-    if obj.requirements:  # a short, stable tag: the full text is in the study's config
-        tag = hashlib.sha1(";".join(map(str, obj.requirements)).encode()).hexdigest()[:6]
-        name += f"-req{tag}"
-    if obj.trajectory != "figure8":
-        name += f"-{obj.trajectory}"
-    if obj.start != "home":
-        name += f"-{obj.start}"
-    if obj.disturbance != "scenario":
-        name += f"-{obj.disturbance}" + (f"{obj.seed}" if obj.disturbance == "random" else "")
-    return name + ("-mo" if multi_objective else "")
-
-
 def config(obj: Objective, multi_objective: bool) -> dict[str, Any]:
-    """What defines a study's objective; a resumed study must match it."""
-    return {
-        "controller": obj.controller, "scenarios": list(obj.scenarios), "cost": obj.cost,
-        "effort_weight": obj.effort_weight, "trajectory": obj.trajectory, "start": obj.start,
-        "disturbance": obj.disturbance, "seed_disturbance": obj.seed if obj.disturbance == "random" else None,
-        "max_torque": obj.max_torque, "multi_objective": multi_objective, "duration": obj.duration,
-        "formulation": obj.formulation, "drive": dict(sorted(obj.drive.items())),
-        "robust": obj.robust, "robust_cvar": obj.robust_cvar, "robust_seed": obj.robust_seed if obj.robust else None,
-        "disturbance_scale": obj.disturbance_scale,
-        "requirements": {"rules": REQUIREMENT_RULES, "stated": [str(r) for r in obj.requirements]},
-    }
+    """What defines a study's objective (a resumed study must match it): the stored config of the Problem this
+    Objective scores (`Problem.config`, the one home of its layout)."""
+    from .problem import Problem
+
+    return Problem(
+        controller=obj.controller, scenarios=obj.scenarios, cost=obj.cost, effort_weight=obj.effort_weight,
+        multi_objective=multi_objective, requirements=obj.requirements, max_torque=obj.max_torque,
+        trajectory=obj.trajectory, start=obj.start, duration=obj.duration, disturbance=obj.disturbance,
+        disturbance_scale=obj.disturbance_scale, disturbance_seed=obj.seed, formulation=obj.formulation,
+        drive=obj.drive, robust=obj.robust, robust_cvar=obj.robust_cvar, robust_seed=obj.robust_seed,
+    ).config()
 
 
 def derived_seed(seed: int | None, n_existing: int, worker: int = 0) -> int | None:
@@ -144,49 +117,26 @@ def counts(study: optuna.Study) -> dict[str, int]:
             (TrialState.COMPLETE, TrialState.FAIL, TrialState.PRUNED, TrialState.RUNNING)}
 
 
-def effective_disturbance(obj: Objective) -> str | dict[int, str]:
-    """The disturbance each scenario ran with: one name, or a mapping if they differ."""
-    kinds = {s: obj.scenario(s).disturbance.kind for s in obj.scenarios}
-    return next(iter(kinds.values())) if len(set(kinds.values())) == 1 else kinds
-
-
 def export(
-    path, study: optuna.Study, trial: optuna.trial.FrozenTrial, obj: Objective, storage_url: str,
+    path, study: optuna.Study, trial: optuna.trial.FrozenTrial, problem, storage_url: str,
     params: DeltaParams | None = None, requirements: list[dict] | None = None, feasible: bool = True,
 ) -> GainsFile:
-    """The trial's gains and how they were tuned. requirements: one entry per requirement with the
-    value the gains achieved (the verdict table's rows); feasible: whether they meet them all."""
-    gains: Gains = params_to_gains(obj.controller, trial.params)
-    tuned = {
-        "scenarios": list(obj.scenarios),
-        "cost": obj.cost,
-        "effort_weight": float(obj.effort_weight),
+    """The trial's gains and how they were tuned: the problem's fields (`Problem.tuned`), then what the trial
+    and study give. requirements: one entry per requirement with the value the gains achieved (the verdict
+    table's rows); feasible: whether they meet them all."""
+    gains: Gains = params_to_gains(problem.controller, trial.params)
+    tuned = problem.tuned()
+    tuned.update({
         "value": float(sum(trial.values)),
-        "per_scenario": {int(s): float(trial.user_attrs[f"value_s{s}"]) for s in obj.scenarios},
+        "per_scenario": {int(s): float(trial.user_attrs[f"value_s{s}"]) for s in problem.scenarios},
         "study": study.study_name,
         "storage": storage_url,
-        "trajectory": obj.trajectory,
-        "start": obj.start,
-        "disturbance": effective_disturbance(obj),
-        "max_torque": obj.max_torque,
-        "formulation": obj.formulation,
-        "drive": {int(s): {k: v for k, v in dataclasses.asdict(obj.scenario(s).drive).items() if v not in (None, False)}
-                  for s in obj.scenarios},
-        "settings": {int(s): {k: getattr(obj.loop(obj.scenario(s)).settings, k)
-                              for k in ("sample_rate", "soft_start")} for s in obj.scenarios},
-        "ran": {int(s): obj.loop(obj.scenario(s)).settings.label for s in obj.scenarios},  # what actually ran
-        "robust": ({"draws": obj.robust, "cvar": obj.robust_cvar, "seed": obj.robust_seed,
-                    "common_random_numbers": True} if obj.robust else None),
         "trial": int(trial.number),
         "trials_complete": counts(study)["complete"],
-        "disturbance_scale": float(obj.disturbance_scale),
-        "requirements_stated": [str(r) for r in obj.requirements],
         "meets_requirements": bool(feasible),
         "requirements": requirements or [],
-    }
-    if obj.disturbance == "random":
-        tuned["disturbance_seed"] = int(obj.seed)
-    gf = GainsFile(obj.controller, gains, tuned, params or DeltaParams())
+    })
+    gf = GainsFile(problem.controller, gains, tuned, params or DeltaParams())
     gf.write(path)
     return gf
 

@@ -1,0 +1,115 @@
+"""tuning.Problem, the one place that declares what a trial scores: it validates itself (errors name the field), and
+the command line, the stored config, the study name and the YAML's tuned section all derive from its fields."""
+
+import dataclasses
+from dataclasses import dataclass, field
+
+import pytest
+import yaml
+
+from tuning.problem import Problem, ProblemError, option, problem_flags
+from tuning.search import build_parser, config_from_args, main
+from tuning.storage import open_storage
+
+
+def option_strings(ap) -> set[str]:
+    return {s for a in ap._actions for s in a.option_strings}
+
+
+@pytest.mark.parametrize("name", [f.name for f in dataclasses.fields(Problem)])
+def test_every_field_is_a_flag_of_the_search_and_reaches_the_config_and_the_yaml(name, tmp_path, capsys):
+    flags = problem_flags()[name]
+    assert flags and set(flags) <= option_strings(build_parser()), (name, flags)
+    p = Problem(controller="pd", scenarios=(1,))
+    assert name in {f.name for f in dataclasses.fields(p)}
+    stored = {"disturbance_seed": "seed_disturbance"}.get(name, name)
+    assert stored in p.config()
+    in_yaml = {"requirements": "requirements_stated", "robust_cvar": "robust", "robust_seed": "robust",
+               "disturbance_seed": None}.get(name, name)  # the seed is recorded where it is used (random)
+    if in_yaml is not None:
+        assert in_yaml in p.tuned()
+
+
+@pytest.mark.parametrize("kw, field_name", [
+    ({"controller": "lqr"}, "controller"), ({"scenarios": ()}, "scenarios"), ({"scenarios": (9,)}, "scenarios"),
+    ({"cost": "mse"}, "cost"), ({"effort_weight": -1.0}, "effort_weight"), ({"duration": 0.5}, "duration"),
+    ({"max_torque": 0.0}, "max_torque"), ({"trajectory": "square"}, "trajectory"), ({"start": "moon"}, "start"),
+    ({"disturbance": "wind"}, "disturbance"), ({"disturbance_scale": float("nan")}, "disturbance_scale"),
+    ({"formulation": "euler"}, "formulation"), ({"robust": -2}, "robust"), ({"robust_cvar": 0.5}, "robust_cvar"),
+    ({"multi_objective": True}, "multi_objective"), ({"requirements": ("s3:rms<=1e-4",)}, "requirements"),
+    ({"drive": {"tau_max": -1.0}}, "drive"), ({"disturbance_seed": -1}, "disturbance_seed"),
+])
+def test_a_bad_field_is_refused_naming_it(kw, field_name):
+    with pytest.raises(ProblemError) as exc:
+        Problem(**kw)
+    assert exc.value.field == field_name and str(exc.value).startswith(f"{field_name}: ")
+
+
+def test_the_command_line_maps_a_field_error_to_its_flag(capsys):
+    assert_exits_2 = pytest.raises(ValueError, match=r"^--duration: expected more than 1 s")
+    with assert_exits_2:
+        config_from_args(build_parser().parse_args(["--scenario", "1", "--duration", "0.5"]))
+
+
+def test_a_problem_is_frozen_and_hashable():
+    p = Problem(scenarios=(2, 2, 1), drive={"tau_max": 30.0})
+    assert p.scenarios == (2, 1)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        p.cost = "iae"
+    with pytest.raises(TypeError):
+        p.drive["tau_max"] = 10.0
+    assert hash(p) == hash(Problem(scenarios=(2, 1), drive={"tau_max": 30.0}))
+
+
+def test_seed_maps_onto_the_problems_two_seeds_unless_they_are_given():
+    parse = lambda *a: config_from_args(build_parser().parse_args(["--scenario", "2", *a]))  # noqa: E731
+    cfg = parse("--seed", "7")
+    assert (cfg.seed, cfg.problem().disturbance_seed, cfg.problem().robust_seed) == (7, 7, 7)
+    cfg = parse("--seed", "7", "--robust-seed", "3")
+    assert (cfg.seed, cfg.problem().disturbance_seed, cfg.problem().robust_seed) == (7, 7, 3)
+    cfg = parse()
+    assert (cfg.seed, cfg.problem().disturbance_seed, cfg.problem().robust_seed) == (None, 0, 0)
+
+
+@dataclass(frozen=True)
+class WithPayloadGuess(Problem):
+    """A field a user adds: it must reach the flags, the stored config, the name and the YAML with no other edit."""
+
+    payload_guess: float = field(default=0.0, metadata=option(
+        "--payload-guess", type=float, metavar="KG", help="what the user believes the payload is"))
+
+
+def test_a_field_added_by_a_subclass_reaches_every_place(tmp_path, capsys):
+    ap = build_parser(WithPayloadGuess)
+    assert "--payload-guess" in option_strings(ap)
+    url = f"journal:{tmp_path / 'j.log'}"
+    a = ap.parse_args(["--scenario", "1", "--controller", "pd", "--payload-guess", "0.25", "--trials", "1",
+                       "--storage", url, "--export", str(tmp_path / "g.yaml"), "--no-summary"])
+    cfg = config_from_args(a, WithPayloadGuess)
+    p = cfg.problem()
+    assert isinstance(p, WithPayloadGuess) and p.payload_guess == 0.25
+    assert p.config()["payload_guess"] == 0.25 and p.tuned()["payload_guess"] == 0.25
+    assert p.study_name() == "pd-s1-ise-payload_guess0.25"
+    from tuning.search import report, run_search
+
+    res = run_search(cfg, log=lambda _: None)
+    report(res)
+    import optuna
+
+    study = optuna.load_study(study_name=p.study_name(), storage=open_storage(url))
+    assert study.user_attrs["config"]["payload_guess"] == 0.25
+    assert yaml.safe_load((tmp_path / "g.yaml").read_text())["tuned"]["payload_guess"] == 0.25
+
+
+def test_the_search_derives_name_config_and_export_from_the_problem(tmp_path, capsys):
+    url = f"journal:{tmp_path / 'j.log'}"
+    out = tmp_path / "g.yaml"
+    assert main(["--scenario", "1", "--controller", "pd", "--trials", "2", "--duration", "3", "--seed", "1",
+                 "--storage", url, "--export", str(out), "--no-summary"]) == 0
+    p = Problem(controller="pd", scenarios=(1,), duration=3.0, disturbance_seed=1, robust_seed=1)
+    import optuna
+
+    study = optuna.load_study(study_name=p.study_name(), storage=open_storage(url))
+    assert study.study_name == "pd-s1-ise-T3" and study.user_attrs["config"] == p.config()
+    tuned = yaml.safe_load(out.read_text())["tuned"]
+    assert {k: tuned[k] for k in p.tuned()} == yaml.safe_load(yaml.safe_dump(p.tuned()))
