@@ -317,10 +317,13 @@ def journal_locked(url):
 
 def test_a_suspended_worker_whose_trial_was_reaped_goes_on(tmp_path, cli_env):
     """A worker stopped longer than --grace (SIGSTOP, a laptop lid) comes back to find its trial marked FAIL by
-    the other worker: Optuna then refuses its tell. It must say so, count it, go on, and the total stay exact."""
+    the other worker: Optuna then refuses its tell. It must say so and go on: the test waits (on the storage) for
+    a later trial the worker completes, then stops the command, which leaves no trial RUNNING. The command has
+    trials left all along (a million, with --timeout as a guard), so that going on does not depend on how many
+    trials the other worker ran meanwhile."""
     url = f"journal:{tmp_path / 'j.log'}"
-    study, export, n = "reaped", tmp_path / "g.yaml", 150  # slots left when it resumes
-    p = search(sigkill_args(url, study, export, n, "--scenario", "1"), cli_env, tmp_path)
+    study, export = "reaped", tmp_path / "g.yaml"
+    p = search(sigkill_args(url, study, export, 1_000_000, "--scenario", "1", "--timeout", "300"), cli_env, tmp_path)
     try:
         victim, number = stop_in_trial(url, study, p)
         deadline = time.time() + 60
@@ -331,14 +334,22 @@ def test_a_suspended_worker_whose_trial_was_reaped_goes_on(tmp_path, cli_env):
             time.sleep(0.2)
         assert t.state == TrialState.FAIL and t.user_attrs["fail_reason"] == heartbeat_reason(GRACE, victim)
         os.kill(victim, signal.SIGCONT)
-        out, err = p.communicate(timeout=300)
+
+        def went_on():
+            return [u for u in trials(url, study) if u.user_attrs.get("pid") == victim and u.number > number
+                    and u.state == TrialState.COMPLETE]
+
+        deadline = time.time() + 120
+        while time.time() < deadline and p.poll() is None and not went_on():
+            time.sleep(0.2)
+        assert went_on(), "the worker did not go on after its trial was reaped"
+        os.kill(p.pid, signal.SIGINT)  # the parent only: it halts the workers after their running trial
+        out, err = p.communicate(timeout=120)
     finally:
         stop_all(p)
-    assert p.returncode == 0, err
+    assert p.returncode == 1 and "stopped on request" in err, err  # an interrupted run
     assert f"trial {number} (pid {victim}) was marked FAIL by another worker" in err
-    ts = check_trials(url, study, export, n)
-    later = [t for t in ts if t.user_attrs.get("pid") == victim and t.number > number]
-    assert any(t.state == TrialState.COMPLETE for t in later), "the worker did not go on after its trial was reaped"
+    check_trials(url, study, export)
 
 
 def test_workers_fork_only_on_linux_without_other_threads(monkeypatch):
