@@ -20,14 +20,20 @@ from .stsmc import STSMC, STSMCGains
 # isort: on
 
 
-def get_controller(name: str) -> type[Controller]:
+def get_controller(name: str | type[Controller]) -> type[Controller]:
+    """The controller class of a registered name; a Controller subclass is taken as it is."""
+    if isinstance(name, type) and issubclass(name, Controller):
+        return name
     try:
         return CONTROLLERS[name]
     except KeyError:
         raise InputError(f"controller: unknown {name!r}, expected one of {', '.join(CONTROLLERS)}") from None
 
 
+from .closed_loop import simulate  # noqa: E402 (the closed loop imports get_controller from here)
+
 __all__ = [
     "BSMC", "BSMCGains", "BSMCLyap", "BSPGains", "Backstepping", "CONTROLLERS", "CTC", "CTCGains", "Controller",
     "Gains", "GainsError", "PD", "PDGains", "STSMC", "STSMCGains", "get_controller",
+    "simulate",
 ]

@@ -90,6 +90,7 @@ class ClosedLoop:
             raise TypeError(f"settings: expected LoopSettings, got {type(self.settings).__name__}")
         self.settings = self.settings.resolved("reduced")
         cls = get_controller(self.controller)
+        self.controller = cls.name  # a Controller subclass is accepted where a name is
         self.gains_cls = cls.gains_cls
         self.plant = DeltaRobot(self.params)
         self.nominal_robot = self.plant if self.nominal in (None, self.params) else DeltaRobot(self.nominal)
@@ -239,6 +240,46 @@ class ClosedLoop:
         return self._trackers[key]
 
     # ------------------------------------------------------------------ running
+    def simulate(self, gains: Gains | None = None, scenario: Scenario | int = 1, start: str = "home",
+                 duration: float = 10.0, dt: float = 1e-3, tau_limit=None, offset=None) -> SimResult:
+        """One run with dense output on 0:dt:duration (s).
+
+        Parameters
+        ----------
+        gains : Gains, optional
+            The controller's gains (its defaults when None).
+        scenario : Scenario or int
+            The run's disturbance and drive; its loop settings must be this loop's.
+        start : {'home', 'reference'}
+        duration, dt : float
+            s, the horizon and the output step.
+        tau_limit : array_like, optional
+            N m per joint, feeds the torque-excess quadrature.
+        offset : array_like, optional
+            rad, added to the start pose.
+
+        Returns
+        -------
+        SimResult
+
+        Raises
+        ------
+        SimulationError
+            The integrator failed, or a sampled run diverged.
+        """
+        if dt is None:
+            raise InputError("dt: a simulation needs an output step in s (ClosedLoop.cost runs without one)")
+        return self.run(gains, scenario, start, duration, dt=dt, tau_limit=tau_limit, offset=offset)
+
+    def cost(self, gains: Gains | None = None, scenario: Scenario | int = 1, start: str = "home",
+             duration: float = 10.0, tau_limit=None, offset=None, track: bool = False,
+             band: float = CONVERGENCE_BAND) -> CostResult:
+        """One run without dense output: the quadratures (ISE, IAE, ITAE, effort, torque excess) and the command at
+        t = 0; with track, also the convergence time within `band` rad and the RMS after 1 s from the 1 ms grid.
+        Parameters as `simulate`; returns a CostResult."""
+        return self.run(gains, scenario, start, duration, dt=None, tau_limit=tau_limit, offset=offset, track=track,
+                        band=band)
+
     def run(
         self,
         gains: Gains | None = None,
@@ -353,3 +394,46 @@ def shared_loop(controller: str, settings: LoopSettings | None = None, params: D
     else:
         cache.move_to_end(key)
     return loop
+
+
+def simulate(controller: str | type, gains: Gains | None = None, scenario: Scenario | int = 1, *,
+             duration: float = 10.0, dt: float = 1e-3, start: str = "home", params: DeltaParams | None = None,
+             nominal: DeltaParams | None = None, settings: LoopSettings | None = None, offset=None) -> SimResult:
+    """One closed-loop run with dense output, on a loop built once per thread for its settings (`shared_loop`):
+    a second call with the same settings does not rebuild.
+
+    Parameters
+    ----------
+    controller : str or Controller subclass
+        A name of `controllers.CONTROLLERS`, or the class itself.
+    gains : Gains, optional
+        Its gains (the defaults when None).
+    scenario : int or Scenario
+        1-4 (model/scenarios.py) or a Scenario; its loop settings are used unless `settings` is given.
+    duration, dt : float
+        s, the horizon and the output step.
+    start : {'home', 'reference'}
+        At rest at home, or on the reference at t = 0.
+    params, nominal : DeltaParams, optional
+        The plant (the paper's when None) and the controller's model (the plant's when None).
+    settings : LoopSettings, optional
+        What shapes the graph (formulation, trajectory, sampling, options); default the scenario's.
+    offset : array_like, optional
+        rad, added to the start pose.
+
+    Returns
+    -------
+    SimResult
+        Named arrays (t, theta, dtheta, theta_ref, tau, tau_cmd, p, p_ref, d), the quadratures, solver status,
+        `metrics()` and `to_pandas()`.
+
+    Examples
+    --------
+    >>> from controllers import simulate
+    >>> run = simulate("bsmc", scenario=2, duration=2.0)
+    >>> run.to_pandas().shape[0]
+    2001
+    """
+    sc = scenario if isinstance(scenario, Scenario) else get_scenario(scenario)
+    loop = shared_loop(controller, settings if settings is not None else sc.settings, params, nominal)
+    return loop.simulate(gains, sc, start, duration, dt, offset=offset)

@@ -23,9 +23,9 @@ import pytest
 from optuna.trial import TrialState
 from oracles import is_feasible
 
+import tuning.job as tune_mod
 from controllers import PDGains
 from controllers.closed_loop import SimulationError
-from tuning import search
 from tuning.gains_io import load_gains
 from tuning.search import SearchConfig, main, run_search
 from tuning.space import gains_to_params
@@ -56,7 +56,7 @@ def trials_of(url, study):
 
 
 def test_replay_violation_is_exported_as_infeasible_and_exits_1(tmp_path, monkeypatch, capsys):
-    real = search.verdict_rows
+    real = tune_mod.verdict_rows
 
     def one_violated(obj, gains, label="best"):
         rows = real(obj, gains, label)
@@ -64,7 +64,7 @@ def test_replay_violation_is_exported_as_infeasible_and_exits_1(tmp_path, monkey
         r[label], r["verdict"] = 2 * r["bound"], "violated"  # what a replay at a tighter tolerance could find
         return rows
 
-    monkeypatch.setattr(search, "verdict_rows", one_violated)
+    monkeypatch.setattr(tune_mod, "verdict_rows", one_violated)
     url, out = journal(tmp_path), tmp_path / "g.yaml"
     rc = main([*SMALL, "--trials", "3", "--storage", url, "--study", "r", "--export", str(out)])
     printed = capsys.readouterr().out
@@ -83,7 +83,7 @@ def test_failed_replay_skips_the_table_and_exports_the_tuners_rows(tmp_path, mon
     def fails(*a, **kw):
         raise SimulationError("IDAS failed (injected)")
 
-    monkeypatch.setattr(search, "verdict_rows", fails)
+    monkeypatch.setattr(tune_mod, "verdict_rows", fails)
     url, out = journal(tmp_path), tmp_path / "g.yaml"
     rc = main([*SMALL, "--trials", "3", "--storage", url, "--study", "f", "--export", str(out)])
     printed = capsys.readouterr().out
@@ -151,9 +151,7 @@ ROLE = {"name": "test"}  # which command this process is: cmd0, cmd1 (set in eac
 def small_config(closed_loop, url, study, trials, export, **kw) -> SearchConfig:
     cfg = SearchConfig(scenarios=(1,), controller="pd", trials=trials, storage=url, study=study, export=str(export),
                        summary=False, progress=False, **kw)
-    obj = cfg.objective()
-    obj.baseline()  # before the fork: the commands inherit it
-    cfg.objective = lambda: obj
+    cfg.objective().baseline()  # builds the loops before the fork (shared_loop): the commands inherit them
     return cfg
 
 
@@ -203,14 +201,14 @@ def check_one_baseline(url, study, n):
 def test_two_first_commands_on_one_new_study(tmp_path, monkeypatch, closed_loop, store):
     url, name = storage_url(store, tmp_path), f"race-{uuid.uuid4().hex[:8]}"
     cfgs = [small_config(closed_loop, url, name, n, tmp_path / f"c{i}.yaml") for i, n in enumerate((3, 4))]
-    real = optuna.create_study
+    real = tune_mod._create_study
     both_looked = FORK.Barrier(2, timeout=LIMIT)
 
     def create_once_both_looked(*a, **kw):
         both_looked.wait()  # both commands found no study, and neither has created it yet
         return real(*a, **kw)
 
-    monkeypatch.setattr(optuna, "create_study", create_once_both_looked)
+    monkeypatch.setattr(tune_mod, "_create_study", create_once_both_looked)
     assert run_together(cfgs, both_looked) == [("ok", 3), ("ok", 4)]
     ts = check_one_baseline(url, name, 3 + 4)
     assert sorted(Counter(t.user_attrs["run_id"] for t in ts).values()) == [3, 4]  # each ran its own trials
@@ -226,13 +224,12 @@ def test_second_command_loading_before_the_config_is_recorded(tmp_path, monkeypa
     cfgs = [small_config(closed_loop, url, name, 3, tmp_path / "c0.yaml"),
             small_config(closed_loop, url, name, 4, tmp_path / "c1.yaml", cost=cost)]
     created, cmd1_saw_no_config = FORK.Event(), FORK.Event()
-    real_create, real_load = optuna.create_study, optuna.load_study
+    real_create, real_load = tune_mod._create_study, optuna.load_study
     real_attrs, real_set = optuna.Study.user_attrs.fget, optuna.Study.set_user_attr
 
     def create(*a, **kw):
-        study = real_create(*a, **kw)
+        real_create(*a, **kw)
         created.set()
-        return study
 
     def load(*a, **kw):
         if ROLE["name"] == "cmd1":
@@ -250,7 +247,7 @@ def test_second_command_loading_before_the_config_is_recorded(tmp_path, monkeypa
             assert cmd1_saw_no_config.wait(LIMIT), "cmd1 never read the study before its config was recorded"
         return real_set(self, key, value)
 
-    monkeypatch.setattr(optuna, "create_study", create)
+    monkeypatch.setattr(tune_mod, "_create_study", create)
     monkeypatch.setattr(optuna, "load_study", load)
     monkeypatch.setattr(optuna.Study, "user_attrs", property(user_attrs))
     monkeypatch.setattr(optuna.Study, "set_user_attr", set_user_attr)

@@ -342,7 +342,10 @@ def test_a_suspended_worker_whose_trial_was_reaped_goes_on(tmp_path, cli_env):
         deadline = time.time() + 120
         while time.time() < deadline and p.poll() is None and not went_on():
             time.sleep(0.2)
-        assert went_on(), "the worker did not go on after its trial was reaped"
+        if not went_on():
+            os.killpg(p.pid, signal.SIGKILL)
+            err = "\n".join(ln for ln in p.communicate()[1].replace("\r", "\n").splitlines() if "trial/s" not in ln)
+            pytest.fail(f"the worker did not go on after its trial was reaped:\n{err[-3000:]}")
         os.kill(p.pid, signal.SIGINT)  # the parent only: it halts the workers after their running trial
         out, err = p.communicate(timeout=120)
     finally:

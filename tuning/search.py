@@ -8,163 +8,52 @@ continues the same study. Ctrl-C (or SIGTERM) stops after the running trial; a
 second Ctrl-C aborts it. Either way no trial is left RUNNING and the best gains so
 far are exported.
 
-`run_search(SearchConfig) -> SearchResult` is the same job as a function (what
-`studies.fair` and `studies.bench` call); `main` parses, calls it and prints.
+The command is a thin layer over `tuning.tune` (tuning/job.py): it parses its flags
+into a `Problem` (tuning/problem.py) and run options, installs the Ctrl-C handlers,
+runs the job, prints and exports. `run_search(SearchConfig) -> SearchResult` is the
+same job with the export, for the other commands that tune (`studies.fair`, `seeds`,
+`bench`).
 """
 
 from __future__ import annotations
 
-import math
 import signal
 import sys
-import time
-import uuid
+import warnings
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import optuna
 import pandas as pd
-from optuna.trial import TrialState
-from tqdm import tqdm
-
-from controllers.closed_loop import SimulationError
-from model.errors import InputError
 
 from .cli import ArgumentParser, run_cli
+from .job import (  # noqa: F401 (re-exported: the names the other commands and scripts use)
+    RUN,
+    SearchConfig,
+    TuningResult,
+    check_sampler,
+    execute,
+    refine_budget,
+    replay_violates,
+    sampler_name,
+    search_time_limit,
+    tuner_rows,
+)
 from .objective import Objective
 from .paths import check_output_file
-from .problem import Problem, ProblemError, add_problem_options, flag_of, problem_from_args
-from .refine import check_refine, refine_search  # --refine
+from .problem import Problem, add_problem_options, problem_from_args
 from .requirements import EXAMPLE, Requirement, load_requirements, parse_requirement
-from .space import SPACES, gains_to_params, params_to_gains
-from .storage import DEFAULT_STORAGE, check_storage, client_commands, open_storage, storage_path, study_names
-from .study import (
-    CONSTRAINT_AWARE,
-    MULTI_OBJECTIVE,
-    SAMPLERS,
-    GracefulStop,
-    best_trial,
-    counts,
-    export,
-    feasible,
-    least_violating,
-    named_constraints,
-    pareto_front,
-    record_best,
-    trial_seconds,
-)
+from .storage import DEFAULT_STORAGE, client_commands
+from .study import SAMPLERS, GracefulStop, counts, named_constraints, pareto_front
 from .tables import format_table
-from .verdict import plain, verdict_rows, verdict_table, violations_text
-from .workers import RunSpec, open_study, reap_stale, run_parallel, run_trials, trials_of_run
-
-
-@dataclass
-class SearchConfig:
-    """One tuning job: what `python -m tuning.search` parses its flags into. Units in the comments."""
-
-    scenarios: tuple[int, ...]
-    controller: str = "bsmc"
-    trials: int = 200  # new trials this job runs (0: export the current best only)
-    total: int | None = None  # instead of trials: run until the study holds this many trials
-    timeout: float | None = None  # s
-    sampler: str | None = None  # tpe (nsga2 with multi_objective)
-    cost: str = "ise"
-    effort_weight: float = 0.0
-    max_torque: float | None = None  # N m, replaces the peak requirement
-    requirements: tuple[Requirement, ...] = ()
-    multi_objective: bool = False
-    storage: str = DEFAULT_STORAGE
-    study: str | None = None  # default derived from the objective
-    export: str | None = None  # default runs/<study>.yaml
-    summary: bool = True  # replay baseline and best for the verdict table
-    robust: int = 0
-    robust_cvar: float | None = None
-    workers: int = 1
-    heartbeat: float = 2.0  # s
-    grace: float = 10.0  # s
-    formulation: str = "ode"
-    trajectory: str = "figure8"
-    start: str = "home"
-    disturbance: str = "scenario"
-    seed: int | None = None
-    disturbance_scale: float = 1.0
-    drive: dict = field(default_factory=dict)
-    progress: bool = True  # a progress bar on stderr
-    refine: int = 0  # --refine: IPOPT from the best N feasible trials after the search (0: off; tuning/refine.py)
-    refine_time: float | None = None  # s, the refinement's budget (None: as long as the search's trials took)
-    duration: float = 10.0  # s, the horizon of every run
-    # the problem's own seeds (None: `seed`, else 0); `seed` itself is the sampler's
-    disturbance_seed: int | None = None
-    robust_seed: int | None = None
-    given: Problem | None = None  # the Problem itself (a command parsed it): wins over the fields above
-
-    def validate(self) -> None:
-        """Everything that can be checked before anything is created; ValueError names the flag."""
-        if self.trials < 0:
-            raise InputError(f"--trials: expected 0 or more, got {self.trials}")
-        if self.total is not None and self.total < 0:
-            raise InputError(f"--total: expected 0 or more, got {self.total}")
-        if self.workers < 1:
-            raise InputError(f"--workers: expected at least 1, got {self.workers}")
-        if not (self.heartbeat > 0 and self.grace > self.heartbeat):
-            raise InputError(f"--heartbeat/--grace: expected 0 < heartbeat < grace, got {self.heartbeat}, "
-                             f"{self.grace}")
-        if self.timeout is not None and not self.timeout > 0:
-            raise InputError(f"--timeout: expected a positive number of seconds, got {self.timeout}")
-        check_sampler(self.sampler_name, self.multi_objective)
-        if self.multi_objective and len(set(self.scenarios)) < 2:
-            raise InputError("--multi-objective: needs two or more scenarios, one objective each")
-        check_refine(self.refine, self.scenarios, self.multi_objective, self.robust, self.drive,  # --refine
-                     self.refine_time, self.timeout)
-        check_storage(self.storage)
-        self.problem()  # every field of what a trial scores
-
-    @property
-    def sampler_name(self) -> str:
-        return sampler_name(self.sampler, self.multi_objective)
-
-    def problem(self) -> Problem:
-        """What a trial scores (tuning/problem.py): the one place the config, the name and the export come from."""
-        if self.given is not None:
-            return self.given
-        seed = self.seed or 0
-        try:
-            return Problem(
-                controller=self.controller, scenarios=tuple(self.scenarios), cost=self.cost,
-                effort_weight=self.effort_weight, multi_objective=self.multi_objective,
-                requirements=tuple(self.requirements), max_torque=self.max_torque, trajectory=self.trajectory,
-                start=self.start, duration=self.duration, disturbance=self.disturbance,
-                disturbance_scale=self.disturbance_scale,
-                disturbance_seed=seed if self.disturbance_seed is None else self.disturbance_seed,
-                formulation=self.formulation, drive=dict(self.drive), robust=self.robust,
-                robust_cvar=self.robust_cvar, robust_seed=seed if self.robust_seed is None else self.robust_seed)
-        except ProblemError as exc:  # this config speaks the command line
-            raise InputError(f"{flag_of(Problem, exc.field)}: {exc.detail}") from None
-
-    def objective(self) -> Objective:
-        return self.problem().objective()
-
-
-def sampler_name(sampler: str | None, multi_objective: bool) -> str:
-    return sampler or ("nsga2" if multi_objective else "tpe")
-
-
-def check_sampler(name: str, multi_objective: bool) -> None:
-    if multi_objective and name not in MULTI_OBJECTIVE:
-        raise InputError(f"--multi-objective: sampler {name!r} is single-objective only "
-                         f"(use one of {', '.join(MULTI_OBJECTIVE)})")
-
-
-def replay_violates(rows: list[dict] | None) -> bool:
-    """The 1 ms verdict replay found a requirement violated (no rows: it did not run)."""
-    return any(r["verdict"] == "violated" for r in rows or [])
+from .verdict import verdict_table, violations_text
 
 
 @dataclass
 class SearchResult:
-    """What a search found. best: the best feasible trial (None: none meets the requirements; then
-    `least_violating` is the closest one, exported under a name that says so)."""
+    """What a search found and where its gains went. best: the best feasible trial (None: none meets the
+    requirements; then `least_violating` is the closest one, exported under a name that says so)."""
 
     study: optuna.Study
     objective: Objective
@@ -179,6 +68,7 @@ class SearchResult:
     config: SearchConfig | None = None
     refine_wall: float = 0.0  # s, --refine after the trials (building its model included)
     refine_budget: float | None = None  # s, what --refine was given
+    tuning: TuningResult | None = None
 
     @property
     def feasible(self) -> bool:
@@ -195,6 +85,7 @@ class SearchResult:
 
     @property
     def returncode(self) -> int:
+        """The command's exit code for this result: 0 tuned gains exported, 1 none or interrupted."""
         return 0 if (self.feasible and not self.replay_disagrees and not self.interrupted) else 1
 
     def table(self) -> pd.DataFrame | None:
@@ -203,201 +94,30 @@ class SearchResult:
         return verdict_table(self.verdict, f"trial {self.exported.number}")
 
 
-def _open_or_create(cfg: SearchConfig, obj: Objective, name: str) -> tuple[optuna.Study, int]:
-    """The study and the trials it held before this command; a new one gets its baseline trial and config.
-
-    Safe for two commands starting on one new study at once. Creating a name is the one atomic step both
-    storages give (the journal: the first CREATE_STUDY record in the file wins; an RDB: the unique study
-    name), so only the command whose create_study succeeds enqueues the baseline; the other gets
-    DuplicatedStudyError and loads the study. The creator records the config after the baseline: a study
-    with its config has its baseline, and one without a config holding at most one WAITING trial may be
-    being created this instant, so it gets --grace s to record its config before the check (a study from
-    elsewhere, which has none, is then taken unchecked, as it always was)."""
-    storage = open_storage(cfg.storage)
-    cc = cfg.problem().config()
-    baseline = gains_to_params(cfg.controller, obj.default_gains)
-    try:
-        study = optuna.load_study(study_name=name, storage=storage)
-    except KeyError:
-        directions = ["minimize"] * (len(obj.scenarios) if cfg.multi_objective else 1)
-        try:
-            study = optuna.create_study(study_name=name, storage=storage, directions=directions)
-        except optuna.exceptions.DuplicatedStudyError:  # another command created it after our load_study
-            study = optuna.load_study(study_name=name, storage=storage)
-        else:
-            study.enqueue_trial(baseline, user_attrs={"baseline": True})
-            study.set_user_attr("config", cc)
-            study.set_user_attr("sampler", cfg.sampler_name)
-            return study, 0
-    deadline, pause = time.monotonic() + cfg.grace, 0.01
-    while (old := study.user_attrs.get("config")) is None and time.monotonic() < deadline:
-        ts = study.get_trials(deepcopy=False)
-        if len(ts) > 1 or any(t.state != TrialState.WAITING for t in ts):
-            break  # trials have run: not a study being created
-        time.sleep(pause)  # polls the storage, which has no notification
-        pause = min(2 * pause, 0.2)
-    if old is not None and old != cc:
-        diff = ", ".join(f"{k}: {old.get(k)!r} -> {v!r}" for k, v in cc.items() if old.get(k) != v)
-        raise InputError(f"--study: {name!r} was created for another objective ({diff}); choose another --study")
-    n_existing = len(study.get_trials(deepcopy=False))
-    study.set_user_attr("sampler", cfg.sampler_name)
-    if n_existing == 0:  # a study made elsewhere, or whose creator died before its baseline
-        study.enqueue_trial(baseline, user_attrs={"baseline": True})
-    return study, n_existing
-
-
 def run_search(cfg: SearchConfig, log: Callable[[str], None] = print, restore_signals: bool = True) -> SearchResult:
-    """Run the job: create or continue the study, run the trials, export the best feasible gains
-    (or the least violating under `<export>.infeasible.yaml`), and replay them for the verdict.
-    SIGINT/SIGTERM stop it gracefully; their handlers are restored on return unless restore_signals
-    is False (the CLI keeps them, so that a late Ctrl-C while the process ends changes nothing)."""
+    """The command's job: `tune`'s (tuning.job.execute) with the Ctrl-C handlers installed, then the export of
+    the best feasible gains (or the least violating under `<export>.infeasible.yaml`). The handlers are restored
+    on return unless restore_signals is False (the CLI keeps them, so that a late Ctrl-C while the process ends
+    changes nothing)."""
     cfg.validate()
-    obj = cfg.objective()
     name = cfg.study or cfg.problem().study_name()
     export_path = Path(cfg.export) if cfg.export else Path("runs") / f"{name}.yaml"
     check_output_file(export_path, "--export")  # before any trial: a run must not end on an unwritable path
     check_output_file(infeasible_path(export_path), "--export")
-
-    optuna.logging.set_verbosity(optuna.logging.ERROR)  # failures are counted and kept in user attrs
-    if cfg.trials == 0 and cfg.total is None:  # export only: the study must exist; create nothing
-        path = storage_path(cfg.storage)
-        if (path is not None and not path.exists()) or name not in study_names(open_storage(cfg.storage,
-                                                                                               create=False)):
-            raise InputError(f"--trials 0: no study {name!r} in {cfg.storage} to export from")
-    study, n_existing = _open_or_create(cfg, obj, name)
-    n_run = cfg.trials if cfg.total is None else max(0, cfg.total - n_existing)
-    spec = RunSpec(cfg.storage, name, obj, cfg.sampler_name, cfg.seed, n_existing, cfg.multi_objective,
-                   run_id=uuid.uuid4().hex[:12], heartbeat=cfg.heartbeat, grace=cfg.grace,
-                   n_params=3 * len(SPACES[cfg.controller]))
-    study, storage = open_study(spec)  # with its heartbeat settings and the worker-0 sampler
-    reap_stale(study, storage, spec.grace)
-    aware = "uses" if cfg.sampler_name in CONSTRAINT_AWARE else "ignores"
-    log(f"study {name!r} in {cfg.storage}: {n_existing} trials so far; running {n_run} more with "
-        f"{cfg.sampler_name} ({aware} the requirements as constraints)"
-        + (f" on {cfg.workers} worker processes" if cfg.workers > 1 else ""))
-
-    stop = GracefulStop(restore=restore_signals)
-    with stop:  # held to the end, so that a late Ctrl-C cannot interrupt the export
-        obj.baseline()  # the requirements, once, before the clock starts (the workers inherit them)
-        tqdm.monitor_interval = 0  # no monitor thread: workers fork only while no other thread runs
-        bar = tqdm(total=n_run, file=sys.stderr, unit="trial", mininterval=0.5, dynamic_ncols=True,
-                   disable=not cfg.progress or n_run == 0)
-
-        def progress(n: int = 1) -> None:
-            """Advance the bar; its 'best' follows every feasible improvement (the summary's rule: the least
-            value, or sum of values, of a complete feasible trial)."""
-            done = [(sum(t.values), t.number) for t in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
-                    if feasible(t)]  # references, no copies
-            if done:
-                v, num = min(done)
-                bar.set_postfix_str(f"best feasible {v:.5g} (trial {num})", refresh=False)
-            bar.update(n)
-
-        t0 = time.perf_counter()
-        search_timeout = search_time_limit(cfg)
-        deadline = time.time() + search_timeout if search_timeout else float("inf")
-        used = [0]
-
-        def claim() -> bool:
-            if used[0] >= n_run or time.time() > deadline:
-                return False
-            used[0] += 1
-            return True
-
-        interrupted = False
-        if n_run and cfg.workers > 1:
-            interrupted = run_parallel(spec, n_run, cfg.workers, search_timeout, stop, progress)
-            reap_stale(study, storage, spec.grace, run_id=spec.run_id)  # the workers are gone
-            missing = n_run - trials_of_run(study, spec.run_id)
-            if missing > 0 and not interrupted and time.time() < deadline:
-                used[0] = n_run - missing  # slots a dead worker claimed but never used
-                interrupted = run_trials(study, storage, spec, claim, stop, progress)
-        elif n_run:
-            interrupted = run_trials(study, storage, spec, claim, stop, progress)
-        reap_stale(study, storage, spec.grace, run_id=spec.run_id)
-        bar.close()
-        wall = time.perf_counter() - t0
-        interrupted = interrupted or stop.requested
-        # --refine: after the search, before the best is chosen, so that the export picks a better refined trial
-        refine_wall, budget = 0.0, None
-        if cfg.refine and not interrupted and not stop.aborted:
-            budget, limit = refine_budget(cfg, study, wall if n_run else None)
-            t_refine = time.perf_counter()
-            refine_search(study, storage, spec, stop, cfg.refine, log, budget, limit)
-            refine_wall = time.perf_counter() - t_refine
-            interrupted = interrupted or stop.requested
-        # --refine end
-
-        best = best_trial(study, cfg.multi_objective)
-        record_best(study, best)
-        closest = None if best is not None else least_violating(study)
-        chosen = best or closest
-        rows = None
+    with GracefulStop(restore=restore_signals) as stop:  # held to the end: a late Ctrl-C cannot cut the export
+        res = execute(cfg, stop, log)
         path = None
-        if chosen is not None:
-            gains = params_to_gains(cfg.controller, chosen.params)
-            if cfg.summary and not stop.aborted:
-                try:
-                    with stop.simulating():  # a Ctrl-C here skips the table
-                        rows = verdict_rows(obj, gains, f"trial {chosen.number}")
-                except KeyboardInterrupt:
-                    log("verdict table skipped (interrupted)")
-                    interrupted = True
-                except SimulationError as exc:
-                    log(f"verdict table skipped: the replay failed ({exc})")
+        if res.exported is not None:
             # the replay decides too: gains the 1 ms replay finds violating never take the asked name
-            meets = best is not None and not replay_violates(rows)
-            path = export_path if meets else infeasible_path(export_path)
-            export(path, study, chosen, cfg.problem(), cfg.storage,
-                   requirements=plain(rows, f"trial {chosen.number}") if rows else tuner_rows(obj, chosen),
-                   feasible=meets)
-        return SearchResult(study, obj, best, closest, path, rows, interrupted, stop.aborted, wall, n_run, cfg,
-                            refine_wall, budget)
-
-
-def search_time_limit(cfg: SearchConfig) -> float | None:
-    """The search's trials' share of --timeout in s: all of it, or with --refine what --refine-time leaves (by
-    default half), so that the command ends by --timeout."""
-    if not cfg.timeout or not cfg.refine:
-        return cfg.timeout
-    return cfg.timeout - cfg.refine_time if cfg.refine_time is not None else cfg.timeout / 2
-
-
-def refine_budget(cfg: SearchConfig, study: optuna.Study, search_wall: float | None) -> tuple[float, str]:
-    """--refine's wall time in s, and the flag that set it: --refine-time, else as long as the search's trials
-    took in this run (with --trials 0, the summed durations of the study's own trials: evaluation time, which
-    with several workers exceeds their wall time), and never past --timeout."""
-    limit = "--refine-time"
-    if cfg.refine_time is not None:
-        budget = cfg.refine_time
-    elif search_wall is not None:
-        budget = search_wall
-    else:
-        budget = sum(trial_seconds(t) for t in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
-                     if t.user_attrs.get("source") != "refine")
-    left = cfg.timeout - (search_wall or 0.0) if cfg.timeout else math.inf
-    if left < budget:
-        budget, limit = left, "--timeout"
-    return max(budget, 0.0), limit
+            path = res.save(export_path if res.feasible else infeasible_path(export_path))
+    return SearchResult(res.study, res.objective, res.best_trial, res.least_violating, path,
+                        res.verdict_rows, res.interrupted, res.aborted, res.wall, res.n_run, cfg, res.refine_wall,
+                        res.refine_budget, res)
 
 
 def infeasible_path(path: Path) -> Path:
     """runs/x.yaml -> runs/x.infeasible.yaml: gains that meet no requirement set never take the asked name."""
     return path.with_name(path.stem + ".infeasible" + (path.suffix or ".yaml"))
-
-
-def tuner_rows(obj: Objective, t: optuna.trial.FrozenTrial) -> list[dict]:
-    """Without a replay: the requirements with the values the tuner itself read in the trial."""
-    rows = []
-    for s in obj.scenarios:
-        bnd = obj.bounds(s)
-        for metric, values in (("conv", t.user_attrs.get(f"conv_s{s}")), ("rms", t.user_attrs.get(f"rms_s{s}"))):
-            for j in range(3):
-                lim = float(bnd[metric][j])
-                if math.isfinite(lim) and values is not None:
-                    rows.append({"scenario": int(s), "metric": metric, "joint": j + 1, "value": values[j],
-                                 "bound": lim, "source": "tuner"})
-    return rows
 
 
 def parse_requirements(texts: list[str], files: list[str]) -> tuple[Requirement, ...]:
@@ -522,6 +242,13 @@ def report(res: SearchResult) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
+    # the command's own process: failures are counted and kept in user attributes, not logged; a bar without a
+    # monitor thread (workers fork only while no other thread runs); CMA-ES's note on constraints said once here
+    optuna.logging.set_verbosity(optuna.logging.ERROR)
+    from tqdm import tqdm
+
+    tqdm.monitor_interval = 0
+    warnings.filterwarnings("ignore", message="Constraints have been set, but CmaEsSampler")
     res = run_search(config_from_args(a), restore_signals=False)
     report(res)
     return res.returncode

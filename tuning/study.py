@@ -6,7 +6,6 @@ import contextlib
 import signal
 import sys
 import threading
-import warnings
 from dataclasses import dataclass
 from typing import Any
 
@@ -46,9 +45,6 @@ def derived_seed(seed: int | None, n_existing: int, worker: int = 0) -> int | No
     if seed is None:
         return None
     return int(np.random.SeedSequence([int(seed), int(n_existing), int(worker)]).generate_state(1)[0])
-
-
-warnings.filterwarnings("ignore", message="Constraints have been set, but CmaEsSampler")
 
 
 def make_sampler(name: str, seed: int | None, multi_objective: bool, n_params: int) -> optuna.samplers.BaseSampler:
@@ -183,14 +179,21 @@ class GracefulStop:
             for sig, h in self._old.items():
                 signal.signal(sig, h)
 
-    def _handle(self, signum, frame) -> None:
+    def request(self) -> None:
+        """What a Ctrl-C does: the first stops after the running trial, the second aborts it (raised only inside a
+        simulation of this thread). A caller with its own signal handling, or a GUI's stop button, calls this."""
         if self.requested:
             self.aborted = True
-            if self.in_simulation:
+            if self.in_simulation and threading.current_thread() is threading.main_thread():
                 raise KeyboardInterrupt  # CasADi turns it into a failed IDAS call
             return
         self.requested = True
-        if not self.quiet:
+
+    def _handle(self, signum, frame) -> None:
+        """The installed signal handler (the command's): says what the first Ctrl-C does."""
+        first = not self.requested
+        self.request()
+        if first and not self.quiet:
             print("\nstopping after the running trial (press Ctrl-C again to abort it)", file=sys.stderr, flush=True)
 
     def callback(self, study: optuna.Study, trial: optuna.trial.FrozenTrial) -> None:

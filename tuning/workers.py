@@ -14,6 +14,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing as mp
 import os
 import socket
@@ -46,7 +47,7 @@ def start_method() -> str:
 class RunSpec:
     """Everything a worker needs; picklable (the objective drops its integrators)."""
 
-    storage_url: str
+    storage_url: str | None  # None: an in-memory study (one process)
     study_name: str
     objective: Objective
     sampler: str
@@ -63,13 +64,11 @@ def is_rdb(url: str) -> bool:
     return url.startswith(("sqlite:", "postgresql", "mysql"))
 
 
-def open_study(spec: RunSpec, worker: int = 0) -> tuple[optuna.Study, BaseStorage]:
-    """The study with its heartbeat settings and this worker's sampler, and the storage it was opened on
-    (the reaper writes to other processes' trials through the storage's public API)."""
-    kw = {}
-    if is_rdb(spec.storage_url):
-        kw = {"heartbeat_interval": max(1, round(spec.heartbeat)), "grace_period": max(2, round(spec.grace))}
-    storage = open_storage(spec.storage_url, **kw)
+def open_study(spec: RunSpec, worker: int = 0, storage: BaseStorage | None = None) -> tuple[optuna.Study, BaseStorage]:
+    """The study with this worker's sampler, and the storage it was opened on (the reaper writes to other
+    processes' trials through the storage's public API); `storage`: one already open (an in-memory one)."""
+    if storage is None:
+        storage = open_storage(spec.storage_url)
     sampler = make_sampler(spec.sampler, derived_seed(spec.seed, spec.n_existing, worker), spec.multi_objective,
                            spec.n_params)
     return optuna.load_study(study_name=spec.study_name, storage=storage, sampler=sampler), storage
@@ -89,10 +88,10 @@ def _fail(storage: BaseStorage, study_id: int, t: optuna.trial.FrozenTrial, reas
 def reap_stale(study: optuna.Study, storage: BaseStorage, grace: float, run_id: str | None = None) -> int:
     """Mark FAIL the RUNNING trials whose worker stopped beating more than `grace` s ago,
     and (with run_id) every RUNNING trial of that run, whose workers have all exited.
-    `storage` is the one the study was opened on (not the wrapper Optuna keeps inside the study)."""
+    `storage` is the one the study was opened on (not the wrapper Optuna keeps inside the study).
+    A trial without the `heartbeat` attribute is judged by its start on the journal; on an RDB storage it is
+    left alone (an earlier version of the tool beat through Optuna's own heartbeat table there)."""
     rdb = isinstance(storage, RDBStorage)
-    if rdb:  # Optuna's own reaper (a no-op without heartbeat settings)
-        optuna.storages.fail_stale_trials(study)
     study_id = storage.get_study_id_from_name(study.study_name)
     n = 0
     now = time.time()
@@ -143,49 +142,66 @@ class Heartbeat:
 
 
 def run_trials(study: optuna.Study, storage: BaseStorage, spec: RunSpec, claim: Callable[[], bool],
-               stop: GracefulStop, on_done: Callable[[], None] = lambda: None) -> bool:
-    """Claim a slot, run one trial, repeat. Returns True when interrupted."""
+               stop: GracefulStop, on_done: Callable[[], None] = lambda: None,
+               callbacks: tuple[Callable, ...] = ()) -> bool:
+    """Claim a slot, run one trial, repeat. Returns True when interrupted.
+
+    Each trial goes through Optuna's ask and tell (no logging of its own, no warnings filters: a library call
+    prints nothing); a thread writes its heartbeat into the trial while it runs, on every shared storage (the
+    reaper reads it on the journal and on RDB storages alike). callbacks: called as callback(study, trial)
+    after each trial, as Optuna's optimize would."""
     obj = spec.objective
-    journal = not is_rdb(spec.storage_url)
+    beats = spec.storage_url is not None  # an in-memory study has no other process to tell that it lives
     host, pid = socket.gethostname(), os.getpid()
 
-    def objective(trial: optuna.Trial):
+    def one_trial() -> None:
+        trial = study.ask()
+        number = trial.number
         for k, v in (("run_id", spec.run_id), ("host", host), ("pid", pid)):
             trial.set_user_attr(k, v)
         try:
-            if journal:
-                with Heartbeat(trial, spec.heartbeat):
-                    return obj(trial, spec.multi_objective, guard=stop.simulating())
-            return obj(trial, spec.multi_objective, guard=stop.simulating())
-        except TrialFailed:
+            with Heartbeat(trial, spec.heartbeat) if beats else contextlib.nullcontext():
+                values = obj(trial, spec.multi_objective, guard=stop.simulating())
+        except TrialFailed:  # its reason is in its user attributes
+            _tell(study, trial, number, spec, state=TrialState.FAIL)
             if stop.aborted:
                 raise KeyboardInterrupt from None
+        except BaseException as exc:  # an abort (KeyboardInterrupt) or a bug: the trial fails, the error goes on
+            if _tell(study, trial, number, spec, state=TrialState.FAIL) and isinstance(exc, Exception):
+                return  # it came from writing to the trial another worker had reaped meanwhile: said, go on
             raise
-
-    current: dict = {}
-
-    def tracked(trial: optuna.Trial):
-        current["number"] = trial.number
-        return objective(trial)
+        else:
+            _tell(study, trial, number, spec, values=values)
+        if callbacks:
+            frozen = study.get_trials(deepcopy=False)[number]  # numbers index a study's trials
+            for cb in callbacks:
+                cb(study, frozen)
 
     try:
         while not stop.requested:
-            if journal:
+            if beats:
                 reap_stale(study, storage, spec.grace)
             if not claim():
                 break
-            try:
-                study.optimize(tracked, n_trials=1, catch=(TrialFailed,), gc_after_trial=False)
-            except ValueError:
-                if not was_reaped(study, current.get("number")):
-                    raise
-                print(f"warning: trial {current['number']} (pid {pid}) was marked FAIL by another worker while "
-                      f"it ran (no heartbeat for {spec.grace:g} s: a stopped or suspended process?); going on",
-                      file=sys.stderr)
+            one_trial()
             on_done()
     except KeyboardInterrupt:
         return True
     return stop.requested
+
+
+def _tell(study: optuna.Study, trial: optuna.Trial, number: int, spec: RunSpec, **kw) -> bool:
+    """Tell the trial's end. If another worker reaped it meanwhile (Optuna refuses the tell), say so and return
+    True: the caller goes on."""
+    try:
+        study.tell(trial, **kw)
+        return False
+    except (ValueError, RuntimeError):
+        if not was_reaped(study, number):
+            raise
+        print(f"warning: trial {number} (pid {os.getpid()}) was marked FAIL by another worker while it ran (no "
+              f"heartbeat for {spec.grace:g} s: a stopped or suspended process?); going on", file=sys.stderr)
+        return True
 
 
 def was_reaped(study: optuna.Study, number: int | None) -> bool:

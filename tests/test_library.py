@@ -1,0 +1,90 @@
+"""The Python API as a script uses it (the library issue's acceptance): tune scenario 2 in memory, read the verdict,
+simulate the gains, save the YAML; nothing printed, no file written, no global state changed, during the call as
+well as after; and the saved YAML replays to the same verdict in `studies.simulate`."""
+
+import os
+import signal
+import threading
+import warnings
+
+import numpy as np
+import optuna
+import pandas as pd
+import pytest
+from test_simulate_cli import close, printed_verdict
+from tqdm import tqdm
+
+from controllers import BSMCGains, simulate
+from studies.simulate import main as simulate_main
+from tuning import GracefulStop, Problem, TuningResult, tune
+
+
+def global_state():
+    return (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM), optuna.logging.get_verbosity(),
+            tqdm.monitor_interval, list(warnings.filters), os.getcwd())
+
+
+def test_tune_and_simulate_from_a_script_leave_no_trace(tmp_path, monkeypatch, capfd):
+    monkeypatch.chdir(tmp_path)
+    before = global_state()
+    during = []
+    res = tune(Problem(controller="bsmc", scenarios=(2,)), n_trials=60, seed=1,
+               callbacks=[lambda study, trial: during.append(global_state())])
+    assert isinstance(res, TuningResult) and isinstance(res.verdict, pd.DataFrame)
+    run = simulate("bsmc", res.gains, scenario=2)
+    head = run.to_pandas().head()
+    assert list(tmp_path.iterdir()) == []  # no file written
+    out, err = capfd.readouterr()
+    assert out == "" and err == "", (out, err)  # nothing printed
+    assert len(during) == 60 and all(s == before for s in during) and global_state() == before
+
+    # what the result holds, against the study itself
+    assert res.feasible and isinstance(res.gains, BSMCGains) and res.best_trial.number == res.exported.number
+    feasible = [t for t in res.study.trials if t.state == optuna.trial.TrialState.COMPLETE
+                and all(v <= 0 for k, v in t.constraints.items() if not k.isdigit())]
+    assert res.best_trial.value == min(t.value for t in feasible)
+    assert res.problem == Problem(controller="bsmc", scenarios=(2,)) and len(res.study.trials) == 60
+    assert any("[" in c for c in res.verdict.columns)  # units in the column names
+    np.testing.assert_allclose(head["t"], np.arange(5) * 1e-3)
+    # the trial's own cost (ode, tracked) against this replay (reduced, dense): the same model to ~1e-6
+    assert run.cost("ise") == pytest.approx(res.best_trial.user_attrs["cost_s2"], rel=1e-4)
+
+    # the YAML replays to the same verdict
+    path = res.save(tmp_path / "g.yaml")
+    capfd.readouterr()
+    assert simulate_main(["--gains", str(path), "--scenario", "2"]) == 0
+    printed = printed_verdict(capfd.readouterr().out)
+    rows = {(r["metric"], str(r["joint"])): r for r in res.verdict_rows if r["joint"] != "all"}
+    assert rows and set(rows) <= set(printed)
+    for key, r in rows.items():
+        assert printed[key]["verdict"] == r["verdict"], key
+        assert close(printed[key]["value"], r[f"trial {res.exported.number}"]), key
+
+
+def test_tune_runs_in_another_thread_and_stops_on_request(capfd):
+    """From a thread other than the main one (a notebook's worker, a GUI): a stop the caller owns ends the run
+    after the running trial."""
+    stop = GracefulStop()
+    box = {}
+
+    def after(study, trial):
+        if trial.number == 2:
+            stop.request()
+
+    def job():
+        box["res"] = tune(Problem(controller="pd", scenarios=(1,)), n_trials=50, seed=0, stop=stop,
+                          callbacks=[after], verdict=False)
+
+    th = threading.Thread(target=job)
+    th.start()
+    th.join(300)
+    res = box["res"]
+    assert res.interrupted and not res.aborted and len(res.study.trials) == 3
+    assert capfd.readouterr() == ("", "")
+
+
+def test_several_workers_need_a_storage():
+    with pytest.raises(ValueError, match=r"^workers: "):
+        tune(Problem(controller="pd", scenarios=(1,)), n_trials=2, workers=2)
+    with pytest.raises(ValueError, match=r"^n_trials: "):
+        tune(Problem(controller="pd", scenarios=(1,)), n_trials=-1)

@@ -1,0 +1,551 @@
+"""`tune(problem, ...) -> TuningResult`: the main job as a library call.
+
+It creates or continues the study, runs the trials (in this process or in worker
+processes), optionally refines the best with IPOPT, and replays the best feasible
+trial for the verdict. It prints nothing and writes no file: no signal handler,
+Optuna's verbosity, tqdm's monitor or a warnings filter is touched, and the study
+lives in memory unless a storage is given. A graceful stop is an object the caller
+passes in (`GracefulStop`; the commands install its signal handlers).
+`tuning.search` is the command on top: it parses, calls, reports and exports.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import math
+import time
+import uuid
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import optuna
+import pandas as pd
+from optuna.exceptions import DuplicatedStudyError
+from optuna.study import StudyDirection
+from optuna.trial import TrialState
+
+from controllers import Gains, get_controller
+from controllers.closed_loop import SimulationError
+from model import DeltaParams
+from model.errors import InputError
+
+from .objective import Objective
+from .problem import Problem, ProblemError, flag_of
+from .refine import check_refine, refine_search
+from .requirements import Requirement
+from .space import SPACES, gains_to_params, params_to_gains
+from .storage import DEFAULT_STORAGE, check_storage, open_storage, storage_path, study_names
+from .study import (
+    CONSTRAINT_AWARE,
+    MULTI_OBJECTIVE,
+    GracefulStop,
+    best_trial,
+    export,
+    feasible,
+    least_violating,
+    record_best,
+    trial_seconds,
+)
+from .verdict import plain, verdict_rows, verdict_table
+from .workers import RunSpec, open_study, reap_stale, run_parallel, run_trials, trials_of_run
+
+
+@dataclass(frozen=True)
+class RunDefaults:
+    """The defaults of a tuning run, shared by `tune` and every command that tunes (one table)."""
+
+    trials: int = 200
+    sampler: str | None = None  # tpe; nsga2 with several objectives
+    workers: int = 1
+    refine: int = 0
+    heartbeat: float = 2.0  # s, between worker heartbeats
+    grace: float = 10.0  # s, without a heartbeat before a RUNNING trial counts as dead
+
+
+RUN = RunDefaults()
+
+
+@dataclass
+class SearchConfig:
+    """One tuning job: what `python -m tuning.search` parses its flags into. Units in the comments."""
+
+    scenarios: tuple[int, ...]
+    controller: str = "bsmc"
+    trials: int = 200  # new trials this job runs (0: export the current best only)
+    total: int | None = None  # instead of trials: run until the study holds this many trials
+    timeout: float | None = None  # s
+    sampler: str | None = None  # tpe (nsga2 with multi_objective)
+    cost: str = "ise"
+    effort_weight: float = 0.0
+    max_torque: float | None = None  # N m, replaces the peak requirement
+    requirements: tuple[Requirement, ...] = ()
+    multi_objective: bool = False
+    storage: str | None = DEFAULT_STORAGE  # None: in memory (tune's default)
+    study: str | None = None  # default derived from the objective
+    export: str | None = None  # default runs/<study>.yaml
+    summary: bool = True  # replay baseline and best for the verdict table
+    robust: int = 0
+    robust_cvar: float | None = None
+    workers: int = 1
+    heartbeat: float = 2.0  # s
+    grace: float = 10.0  # s
+    formulation: str = "ode"
+    trajectory: str = "figure8"
+    start: str = "home"
+    disturbance: str = "scenario"
+    seed: int | None = None
+    disturbance_scale: float = 1.0
+    drive: dict = field(default_factory=dict)
+    progress: bool = True  # a progress bar on stderr
+    refine: int = 0  # --refine: IPOPT from the best N feasible trials after the search (0: off; tuning/refine.py)
+    refine_time: float | None = None  # s, the refinement's budget (None: as long as the search's trials took)
+    duration: float = 10.0  # s, the horizon of every run
+    # the problem's own seeds (None: `seed`, else 0); `seed` itself is the sampler's
+    disturbance_seed: int | None = None
+    robust_seed: int | None = None
+    given: Problem | None = None  # the Problem itself (a command parsed it): wins over the fields above
+
+    def validate(self) -> None:
+        """Everything that can be checked before anything is created; ValueError names the flag."""
+        if self.trials < 0:
+            raise InputError(f"--trials: expected 0 or more, got {self.trials}")
+        if self.total is not None and self.total < 0:
+            raise InputError(f"--total: expected 0 or more, got {self.total}")
+        if self.workers < 1:
+            raise InputError(f"--workers: expected at least 1, got {self.workers}")
+        if not (self.heartbeat > 0 and self.grace > self.heartbeat):
+            raise InputError(f"--heartbeat/--grace: expected 0 < heartbeat < grace, got {self.heartbeat}, "
+                             f"{self.grace}")
+        if self.timeout is not None and not self.timeout > 0:
+            raise InputError(f"--timeout: expected a positive number of seconds, got {self.timeout}")
+        check_sampler(self.sampler_name, self.multi_objective)
+        if self.multi_objective and len(set(self.scenarios)) < 2:
+            raise InputError("--multi-objective: needs two or more scenarios, one objective each")
+        check_refine(self.refine, self.scenarios, self.multi_objective, self.robust, self.drive,  # --refine
+                     self.refine_time, self.timeout)
+        if self.storage is not None:
+            check_storage(self.storage)
+        self.problem()  # every field of what a trial scores
+
+    @property
+    def sampler_name(self) -> str:
+        return sampler_name(self.sampler, self.multi_objective)
+
+    def problem(self) -> Problem:
+        """What a trial scores (tuning/problem.py): the one place the config, the name and the export come from."""
+        if self.given is not None:
+            return self.given
+        seed = self.seed or 0
+        try:
+            return Problem(
+                controller=self.controller, scenarios=tuple(self.scenarios), cost=self.cost,
+                effort_weight=self.effort_weight, multi_objective=self.multi_objective,
+                requirements=tuple(self.requirements), max_torque=self.max_torque, trajectory=self.trajectory,
+                start=self.start, duration=self.duration, disturbance=self.disturbance,
+                disturbance_scale=self.disturbance_scale,
+                disturbance_seed=seed if self.disturbance_seed is None else self.disturbance_seed,
+                formulation=self.formulation, drive=dict(self.drive), robust=self.robust,
+                robust_cvar=self.robust_cvar, robust_seed=seed if self.robust_seed is None else self.robust_seed)
+        except ProblemError as exc:  # this config speaks the command line
+            raise InputError(f"{flag_of(Problem, exc.field)}: {exc.detail}") from None
+
+    def objective(self) -> Objective:
+        return self.problem().objective()
+
+
+def sampler_name(sampler: str | None, multi_objective: bool) -> str:
+    return sampler or ("nsga2" if multi_objective else "tpe")
+
+
+def check_sampler(name: str, multi_objective: bool) -> None:
+    if multi_objective and name not in MULTI_OBJECTIVE:
+        raise InputError(f"--multi-objective: sampler {name!r} is single-objective only "
+                         f"(use one of {', '.join(MULTI_OBJECTIVE)})")
+
+
+def replay_violates(rows: list[dict] | None) -> bool:
+    """The 1 ms verdict replay found a requirement violated (no rows: it did not run)."""
+    return any(r["verdict"] == "violated" for r in rows or [])
+
+
+@contextlib.contextmanager
+def _quiet(logger: str):
+    """Optuna's storages log a study's creation at INFO, Optuna's default verbosity. Only that one logger is held
+    at WARNING for the one call (Optuna's own verbosity, the level of its root logger, is never touched)."""
+    lg = logging.getLogger(logger)
+    old = lg.level
+    lg.setLevel(logging.WARNING)
+    try:
+        yield
+    finally:
+        lg.setLevel(old)
+
+
+def _create_study(storage, directions: list[StudyDirection], name: str) -> None:
+    """Create the study through the storage's own call (optuna.create_study would log it), with its INFO line
+    held back: a library call prints nothing. Raises DuplicatedStudyError when the name exists."""
+    with _quiet(type(storage).__module__):
+        storage.create_new_study(directions, name)
+
+
+def _open_or_create(cfg: SearchConfig, storage, name: str) -> tuple[optuna.Study, int]:
+    """The study and the trials it held before this command; a new one gets its baseline trial and config.
+
+    Safe for two commands starting on one new study at once. Creating a name is the one atomic step both
+    storages give (the journal: the first CREATE_STUDY record in the file wins; an RDB: the unique study
+    name), so only the command whose create_study succeeds enqueues the baseline; the other gets
+    DuplicatedStudyError and loads the study. The creator records the config after the baseline: a study
+    with its config has its baseline, and one without a config holding at most one WAITING trial may be
+    being created this instant, so it gets --grace s to record its config before the check (a study from
+    elsewhere, which has none, is then taken unchecked, as it always was)."""
+    cc = cfg.problem().config()
+    baseline = gains_to_params(cfg.controller, get_controller(cfg.controller).default_gains())
+    try:
+        study = optuna.load_study(study_name=name, storage=storage)
+    except KeyError:
+        directions = [StudyDirection.MINIMIZE] * (len(cfg.problem().scenarios) if cfg.multi_objective else 1)
+        try:
+            _create_study(storage, directions, name)
+        except DuplicatedStudyError:  # another command created it after our load_study
+            study = optuna.load_study(study_name=name, storage=storage)
+        else:
+            study = optuna.load_study(study_name=name, storage=storage)
+            study.enqueue_trial(baseline, user_attrs={"baseline": True})
+            study.set_user_attr("config", cc)
+            study.set_user_attr("sampler", cfg.sampler_name)
+            return study, 0
+    deadline, pause = time.monotonic() + cfg.grace, 0.01
+    while (old := study.user_attrs.get("config")) is None and time.monotonic() < deadline:
+        ts = study.get_trials(deepcopy=False)
+        if len(ts) > 1 or any(t.state != TrialState.WAITING for t in ts):
+            break  # trials have run: not a study being created
+        time.sleep(pause)  # polls the storage, which has no notification
+        pause = min(2 * pause, 0.2)
+    if old is not None and old != cc:
+        diff = ", ".join(f"{k}: {old.get(k)!r} -> {v!r}" for k, v in cc.items() if old.get(k) != v)
+        raise InputError(f"--study: {name!r} was created for another objective ({diff}); choose another --study")
+    n_existing = len(study.get_trials(deepcopy=False))
+    study.set_user_attr("sampler", cfg.sampler_name)
+    if n_existing == 0:  # a study made elsewhere, or whose creator died before its baseline
+        study.enqueue_trial(baseline, user_attrs={"baseline": True})
+    return study, n_existing
+
+
+def search_time_limit(cfg: SearchConfig) -> float | None:
+    """The search's trials' share of --timeout in s: all of it, or with --refine what --refine-time leaves (by
+    default half), so that the command ends by --timeout."""
+    if not cfg.timeout or not cfg.refine:
+        return cfg.timeout
+    return cfg.timeout - cfg.refine_time if cfg.refine_time is not None else cfg.timeout / 2
+
+
+def refine_budget(cfg: SearchConfig, study: optuna.Study, search_wall: float | None) -> tuple[float, str]:
+    """--refine's wall time in s, and the flag that set it: --refine-time, else as long as the search's trials
+    took in this run (with --trials 0, the summed durations of the study's own trials: evaluation time, which
+    with several workers exceeds their wall time), and never past --timeout."""
+    limit = "--refine-time"
+    if cfg.refine_time is not None:
+        budget = cfg.refine_time
+    elif search_wall is not None:
+        budget = search_wall
+    else:
+        budget = sum(trial_seconds(t) for t in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
+                     if t.user_attrs.get("source") != "refine")
+    left = cfg.timeout - (search_wall or 0.0) if cfg.timeout else math.inf
+    if left < budget:
+        budget, limit = left, "--timeout"
+    return max(budget, 0.0), limit
+
+
+def tuner_rows(obj: Objective, t: optuna.trial.FrozenTrial) -> list[dict]:
+    """Without a replay: the requirements with the values the tuner itself read in the trial."""
+    rows = []
+    for s in obj.scenarios:
+        bnd = obj.bounds(s)
+        for metric, values in (("conv", t.user_attrs.get(f"conv_s{s}")), ("rms", t.user_attrs.get(f"rms_s{s}"))):
+            for j in range(3):
+                lim = float(bnd[metric][j])
+                if math.isfinite(lim) and values is not None:
+                    rows.append({"scenario": int(s), "metric": metric, "joint": j + 1, "value": values[j],
+                                 "bound": lim, "source": "tuner"})
+    return rows
+
+
+
+@dataclass
+class TuningResult:
+    """What a tuning run found.
+
+    Attributes
+    ----------
+    problem : Problem
+        What the trials scored.
+    study : optuna.Study
+        The study (in memory unless a storage was given).
+    best_trial : optuna.trial.FrozenTrial or None
+        The best feasible complete trial in the tuner's own check (None: no trial meets the requirements).
+    least_violating : optuna.trial.FrozenTrial or None
+        Without a feasible trial, the complete trial closest to feasible.
+    verdict_rows : list of dict or None
+        The 1 ms replay of the exported trial against the baseline, one row per requirement and metric (SI
+        units); None when the replay was not asked for, was interrupted or failed.
+    interrupted, aborted : bool
+        A stop was requested (the running trial finished), or a second one aborted the running trial.
+    wall : float
+        s, the trials of this run; `refine_wall`, `refine_budget`: s, the refinement's time and budget.
+    n_run : int
+        Trials this run asked for.
+    """
+
+    problem: Problem
+    study: optuna.Study
+    best_trial: optuna.trial.FrozenTrial | None
+    least_violating: optuna.trial.FrozenTrial | None
+    verdict_rows: list[dict] | None
+    interrupted: bool
+    aborted: bool
+    wall: float
+    n_run: int
+    refine_wall: float = 0.0
+    refine_budget: float | None = None
+    storage_label: str = "in memory"
+    objective: Objective | None = field(default=None, repr=False)  # the one that scored this run's trials
+
+    @property
+    def replay_disagrees(self) -> bool:
+        """The tuner found a feasible best, but the 1 ms replay of the verdict finds a requirement violated."""
+        return self.best_trial is not None and replay_violates(self.verdict_rows)
+
+    @property
+    def feasible(self) -> bool:
+        """A trial meets every requirement, in the tuner's check and in the replay (where it ran)."""
+        return self.best_trial is not None and not self.replay_disagrees
+
+    @property
+    def exported(self) -> optuna.trial.FrozenTrial | None:
+        """The trial `save` writes: the best feasible, else the least violating."""
+        return self.best_trial or self.least_violating
+
+    @property
+    def gains(self) -> Gains | None:
+        """The best feasible trial's gains (the controller's Gains object); None when none is feasible."""
+        return params_to_gains(self.problem.controller, self.best_trial.params) if self.feasible else None
+
+    @property
+    def verdict(self) -> pd.DataFrame | None:
+        """The verdict table: each requirement and metric, the exported trial against the baseline (units in
+        the column names); None without a replay."""
+        if self.verdict_rows is None or self.exported is None:
+            return None
+        return verdict_table(self.verdict_rows, f"trial {self.exported.number}")
+
+    def save(self, path: str | Path, params: DeltaParams | None = None) -> Path:
+        """Write the exported trial's gains YAML (what `python -m studies.simulate --gains` reads) to `path`;
+        `tuned.meets_requirements` says whether they meet them. Raises ValueError with no trial to save."""
+        t = self.exported
+        if t is None:
+            raise ValueError("no complete trial to save")
+        path = Path(path)
+        obj = self.objective or self.problem.objective()
+        export(path, self.study, t, self.problem, self.storage_label, params=params,
+               requirements=plain(self.verdict_rows, f"trial {t.number}") if self.verdict_rows
+               else tuner_rows(obj, t), feasible=self.feasible)
+        return path
+
+
+def execute(cfg: SearchConfig, stop: GracefulStop, log: Callable[[str], None], callbacks: Iterable[Callable] = (),
+            storage=None) -> TuningResult:
+    """The job itself (`tune` and `tuning.search` both run it): create or continue the study, run the trials,
+    refine, choose the best and replay it. Writes nothing but the storage; `stop` is only read."""
+    problem = cfg.problem()
+    obj = problem.objective()
+    name = cfg.study or problem.study_name()
+    if storage is None:
+        if cfg.trials == 0 and cfg.total is None:  # export only: the study must exist; create nothing
+            path = storage_path(cfg.storage)
+            if (path is not None and not path.exists()) or name not in study_names(open_storage(cfg.storage,
+                                                                                                   create=False)):
+                raise InputError(f"--trials 0: no study {name!r} in {cfg.storage} to export from")
+        storage = open_storage(cfg.storage)
+    study, n_existing = _open_or_create(cfg, storage, name)
+    n_run = cfg.trials if cfg.total is None else max(0, cfg.total - n_existing)
+    spec = RunSpec(cfg.storage, name, obj, cfg.sampler_name, cfg.seed, n_existing, cfg.multi_objective,
+                   run_id=uuid.uuid4().hex[:12], heartbeat=cfg.heartbeat, grace=cfg.grace,
+                   n_params=3 * len(SPACES[cfg.controller]))
+    study, storage = open_study(spec, storage=storage)  # with the worker-0 sampler
+    shared = cfg.storage is not None
+    if shared:
+        reap_stale(study, storage, spec.grace)
+    aware = "uses" if cfg.sampler_name in CONSTRAINT_AWARE else "ignores"
+    log(f"study {name!r} in {cfg.storage if shared else 'memory'}: {n_existing} trials so far; running {n_run} "
+        f"more with {cfg.sampler_name} ({aware} the requirements as constraints)"
+        + (f" on {cfg.workers} worker processes" if cfg.workers > 1 else ""))
+
+    obj.baseline()  # the requirements, once, before the clock starts (the workers inherit them)
+    bar = None
+    if cfg.progress and n_run:
+        import sys
+
+        from tqdm import tqdm
+
+        bar = tqdm(total=n_run, file=sys.stderr, unit="trial", mininterval=0.5, dynamic_ncols=True)
+
+    def progress(n: int = 1) -> None:
+        """Advance the bar; its 'best' follows every feasible improvement (the summary's rule: the least
+        value, or sum of values, of a complete feasible trial)."""
+        if bar is None:
+            return
+        done = [(sum(t.values), t.number) for t in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
+                if feasible(t)]  # references, no copies
+        if done:
+            v, num = min(done)
+            bar.set_postfix_str(f"best feasible {v:.5g} (trial {num})", refresh=False)
+        bar.update(n)
+
+    callbacks = tuple(callbacks)
+    t0 = time.perf_counter()
+    search_timeout = search_time_limit(cfg)
+    deadline = time.time() + search_timeout if search_timeout else float("inf")
+    used = [0]
+
+    def claim() -> bool:
+        if used[0] >= n_run or time.time() > deadline:
+            return False
+        used[0] += 1
+        return True
+
+    interrupted = False
+    if n_run and cfg.workers > 1:
+        interrupted = run_parallel(spec, n_run, cfg.workers, search_timeout, stop, progress)
+        reap_stale(study, storage, spec.grace, run_id=spec.run_id)  # the workers are gone
+        missing = n_run - trials_of_run(study, spec.run_id)
+        if missing > 0 and not interrupted and time.time() < deadline:
+            used[0] = n_run - missing  # slots a dead worker claimed but never used
+            interrupted = run_trials(study, storage, spec, claim, stop, progress, callbacks)
+    elif n_run:
+        interrupted = run_trials(study, storage, spec, claim, stop, progress, callbacks)
+    if shared:
+        reap_stale(study, storage, spec.grace, run_id=spec.run_id)
+    if bar is not None:
+        bar.close()
+    wall = time.perf_counter() - t0
+    interrupted = interrupted or stop.requested
+    # after the search, before the best is chosen, so that the export picks a better refined trial
+    refine_wall, budget = 0.0, None
+    if cfg.refine and not interrupted and not stop.aborted:
+        budget, limit = refine_budget(cfg, study, wall if n_run else None)
+        t_refine = time.perf_counter()
+        refine_search(study, storage, spec, stop, cfg.refine, log, budget, limit)
+        refine_wall = time.perf_counter() - t_refine
+        interrupted = interrupted or stop.requested
+
+    best = best_trial(study, cfg.multi_objective)
+    if shared:
+        record_best(study, best)
+    closest = None if best is not None else least_violating(study)
+    chosen = best or closest
+    rows = None
+    if chosen is not None and cfg.summary and not stop.aborted:
+        gains = params_to_gains(cfg.controller, chosen.params)
+        try:
+            with stop.simulating():  # a Ctrl-C here skips the table
+                rows = verdict_rows(obj, gains, f"trial {chosen.number}")
+        except KeyboardInterrupt:
+            log("verdict table skipped (interrupted)")
+            interrupted = True
+        except SimulationError as exc:
+            log(f"verdict table skipped: the replay failed ({exc})")
+    return TuningResult(problem, study, best, closest, rows, interrupted, stop.aborted, wall, n_run, refine_wall,
+                        budget, cfg.storage if shared else "in memory", obj)
+
+
+def tune(
+    problem: Problem,
+    *,
+    n_trials: int = RUN.trials,
+    timeout: float | None = None,
+    storage: str | None = None,
+    study_name: str | None = None,
+    sampler: str | None = RUN.sampler,
+    seed: int | None = None,
+    workers: int = RUN.workers,
+    refine: int = RUN.refine,
+    callbacks: Iterable[Callable] = (),
+    progress: bool = False,
+    stop: GracefulStop | None = None,
+    total: int | None = None,
+    refine_time: float | None = None,
+    heartbeat: float = RUN.heartbeat,
+    grace: float = RUN.grace,
+    verdict: bool = True,
+) -> TuningResult:
+    """Tune the gains of `problem.controller` for `problem`.
+
+    Parameters
+    ----------
+    problem : Problem
+        What a trial scores.
+    n_trials : int
+        New trials this call runs (0: only choose and replay the study's best). `total` instead: run until the
+        study holds that many.
+    timeout : float, optional
+        s for the whole call (the search's trials get what `refine_time` leaves, by default half with refine).
+    storage : str, optional
+        An Optuna storage URL (journal:PATH, sqlite:///PATH, postgresql://...); None: in memory.
+    study_name : str, optional
+        Default `problem.study_name()`.
+    sampler : {'tpe', 'cmaes', 'random', 'nsga2'}, optional
+        Default tpe (nsga2 with several objectives).
+    seed : int, optional
+        The sampler's seed (the problem's own seeds are `Problem.disturbance_seed` and `robust_seed`). With one
+        worker on a fresh study, the same seed gives the same trials.
+    workers : int
+        Worker processes (each its own integrators); more than one needs a storage they can all open.
+    refine : int
+        IPOPT from the best N feasible trials after the search (0: off; docs/refine.md).
+    callbacks : iterable of callables
+        callback(study, trial) after each trial of this process, as Optuna's optimize calls them.
+    progress : bool
+        A progress bar on stderr.
+    stop : GracefulStop, optional
+        A graceful stop the caller controls (e.g. from its own signal handlers): `stop.request()` ends the run
+        after the running trial, a second request aborts it.
+    heartbeat, grace : float
+        s between a running trial's heartbeats, and without one before another worker marks it FAIL.
+    verdict : bool
+        Replay the best trial against the baseline at 1 ms (the `verdict` table).
+
+    Returns
+    -------
+    TuningResult
+
+    Raises
+    ------
+    InputError
+        A bad argument (the message names it), or a storage that cannot be used.
+    """
+    for name, v, ok, what in (("n_trials", n_trials, n_trials >= 0, "0 or more"),
+                              ("workers", workers, workers >= 1, "at least 1"),
+                              ("timeout", timeout, timeout is None or timeout > 0, "a positive number of seconds"),
+                              ("heartbeat", heartbeat, 0 < heartbeat < grace, "0 < heartbeat < grace")):
+        if not ok:
+            raise InputError(f"{name}: expected {what}, got {v!r}")
+    if workers > 1 and storage is None:
+        raise InputError("workers: several worker processes need a storage they can all open (storage=...); "
+                         "an in-memory study lives in this process only")
+    if not isinstance(problem, Problem):
+        raise InputError(f"problem: expected a tuning.Problem, got {type(problem).__name__}")
+    cfg = SearchConfig(
+        scenarios=problem.scenarios, controller=problem.controller, multi_objective=problem.multi_objective,
+        robust=problem.robust, drive=dict(problem.drive), trials=n_trials, total=total, timeout=timeout,
+        sampler=sampler, storage=storage, study=study_name, summary=verdict, workers=workers, heartbeat=heartbeat,
+        grace=grace, seed=seed, progress=progress, refine=refine, refine_time=refine_time, given=problem)
+    cfg.validate()
+    mem = None
+    if storage is None:
+        from optuna.storages import InMemoryStorage
+
+        mem = InMemoryStorage()
+    return execute(cfg, stop or GracefulStop(), lambda _: None, callbacks, storage=mem)
