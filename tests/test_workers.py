@@ -125,17 +125,16 @@ def sigkill_args(url, study, export, n, *extra):
             "--export", str(export), "--no-summary", *extra]
 
 
-def run_sigkill(url, tmp_path, env, journal):
+def run_sigkill(url, tmp_path, env, n=60):
     """Kill a worker inside a trial; the command still runs exactly n trials and leaves none RUNNING.
 
     Who marks the killed trial FAIL is a race the design allows: the surviving worker's
     reaper once its heartbeat is older than --grace, or, when the survivor has used up the
-    remaining trials first, the exiting command. On the journal storage the reason must be
-    one of those two, exactly; Optuna's RDB heartbeat (fail_stale_trials) gives none of its own.
+    remaining trials first, the exiting command. The reason must be one of those two, exactly,
+    on the journal and on PostgreSQL alike (the tool's own heartbeat on every shared storage).
     """
     study = f"k{uuid.uuid4().hex[:8]}"
     export = tmp_path / f"{study}.yaml"
-    n = 60
     p = search(sigkill_args(url, study, export, n), env, tmp_path)
     try:
         victim, victim_trial = sigkill_in_trial(url, study, p)
@@ -146,8 +145,7 @@ def run_sigkill(url, tmp_path, env, journal):
     ts = check_trials(url, study, export, n)
     killed = next(t for t in ts if t.number == victim_trial)
     assert killed.state == TrialState.FAIL
-    if journal:
-        assert killed.user_attrs.get("fail_reason") in (heartbeat_reason(GRACE, victim), EXIT_REASON), killed.user_attrs
+    assert killed.user_attrs.get("fail_reason") in (heartbeat_reason(GRACE, victim), EXIT_REASON), killed.user_attrs
     assert not [t for t in ts if t.state == TrialState.RUNNING]
 
 
@@ -156,7 +154,7 @@ def test_two_workers_exact_total_journal(tmp_path, cli_env):
 
 
 def test_sigkill_worker_journal_exact_total(tmp_path, cli_env):
-    run_sigkill(f"journal:{tmp_path / 'j.log'}", tmp_path, cli_env, journal=True)
+    run_sigkill(f"journal:{tmp_path / 'j.log'}", tmp_path, cli_env)
 
 
 def test_sigkill_worker_journal_heartbeat(tmp_path, cli_env):
@@ -255,8 +253,7 @@ def test_workers_exact_total_postgres(tmp_path, cli_env, workers):
 
 @needs_pg
 def test_sigkill_worker_postgres_heartbeat(tmp_path, cli_env):
-    # Optuna's RDB heartbeat marks it FAIL (fail_stale_trials sets no reason of its own)
-    run_sigkill(PG, tmp_path, cli_env, journal=False)
+    run_sigkill(PG, tmp_path, cli_env, n=30)  # each trial writes about 35 records to the server
 
 
 def test_derived_seeds_differ_per_worker_and_are_the_same_in_every_process(cli_env):
