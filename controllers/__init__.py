@@ -4,9 +4,7 @@ Each law's file registers it (`class X(Controller, register=True)`); importing t
 order, fills `CONTROLLERS` in the order of the tables and figures (pd, bsp, bsmc, bsmc-lyap, ctc, stsmc).
 """
 
-from model.errors import InputError
-
-from .base import CONTROLLERS, Controller, Gains, GainsError
+from .base import CONTROLLERS, Controller, Gains, GainsError, get_controller
 
 # isort: off
 # registration order is import order: keep it, not the alphabet
@@ -19,18 +17,7 @@ from .stsmc import STSMC, STSMCGains
 
 # isort: on
 
-
-def get_controller(name: str | type[Controller]) -> type[Controller]:
-    """The controller class of a registered name; a Controller subclass is taken as it is."""
-    if isinstance(name, type) and issubclass(name, Controller):
-        return name
-    try:
-        return CONTROLLERS[name]
-    except KeyError:
-        raise InputError(f"controller: unknown {name!r}, expected one of {', '.join(CONTROLLERS)}") from None
-
-
-from .closed_loop import simulate  # noqa: E402 (the closed loop imports get_controller from here)
+from .closed_loop import simulate  # after the laws: registration order is import order
 
 __all__ = [
     "BSMC", "BSMCGains", "BSMCLyap", "BSPGains", "Backstepping", "CONTROLLERS", "CTC", "CTCGains", "Controller",

@@ -247,3 +247,13 @@ class Controller:
     @classmethod
     def default_gains(cls) -> Gains:
         return cls.gains_cls()
+
+
+def get_controller(name: str | type[Controller]) -> type[Controller]:
+    """The controller class of a registered name; a Controller subclass is taken as it is."""
+    if isinstance(name, type) and issubclass(name, Controller):
+        return name
+    try:
+        return CONTROLLERS[name]
+    except KeyError:
+        raise InputError(f"controller: unknown {name!r}, expected one of {', '.join(CONTROLLERS)}") from None

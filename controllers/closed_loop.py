@@ -30,8 +30,7 @@ from model.errors import InputError, check_horizon
 from model.scenarios import LoopSettings, Scenario, get_scenario
 from model.trajectories import HOME, make_reference
 
-from . import get_controller
-from .base import Gains
+from .base import Gains, get_controller
 from .drive import BIG, applied, drive_values, friction, sensing_values
 from .errors import SimulationError
 from .layout import DRIVE_BLOCKS, ParamLayout

@@ -15,6 +15,12 @@ os.environ["DELTA_JIT_CACHE"] = str(JIT_CACHE)
 # a developer's own storage must never reach a test's subprocess
 os.environ.pop("DELTA_STORAGE", None)
 
+# The test process is set up as a command's (tuning.search.main) would be: no tqdm monitor thread, since the
+# tuner's workers fork only while no other thread runs (tuning.workers.start_method).
+from tqdm import tqdm  # noqa: E402
+
+tqdm.monitor_interval = 0
+
 try:  # property-based tests: no deadline (a deadline is a timing assertion); in CI the same examples every run
     from hypothesis import settings as _hypothesis
 
@@ -23,6 +29,27 @@ try:  # property-based tests: no deadline (a deadline is a timing assertion); in
     _hypothesis.load_profile("ci" if os.environ.get("CI") else "dev")
 except ImportError:  # the `test` extra installs it
     pass
+
+
+@pytest.fixture(autouse=True)
+def _process_state_restored():
+    """A command's main() run in this process keeps what a CLI process keeps (its Ctrl-C handlers, Optuna's
+    verbosity, tqdm's monitor, a warnings filter); put pytest's back after every test, so that a Ctrl-C still
+    stops the test run and no test sees another's settings."""
+    import signal
+    import warnings
+
+    import optuna
+    from tqdm import tqdm
+
+    handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    verbosity, monitor, filters = optuna.logging.get_verbosity(), tqdm.monitor_interval, list(warnings.filters)
+    yield
+    for sig, handler in handlers.items():
+        signal.signal(sig, handler)
+    optuna.logging.set_verbosity(verbosity)
+    tqdm.monitor_interval = monitor
+    warnings.filters[:] = filters
 
 
 @pytest.fixture(scope="session")

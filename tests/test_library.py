@@ -39,12 +39,19 @@ def test_tune_and_simulate_from_a_script_leave_no_trace(tmp_path, monkeypatch, c
     assert len(during) == 60 and all(s == before for s in during) and global_state() == before
 
     # what the result holds, against the study itself
-    assert res.feasible and isinstance(res.gains, BSMCGains) and res.best_trial.number == res.exported.number
+    assert res.feasible and isinstance(res.gains, BSMCGains)
+    p = res.best_trial.params  # the gains are the best trial's parameters, phi fixed at 1
+    np.testing.assert_array_equal(res.gains.vector(), [p[f"{g}_{j}"] for g in ("mu", "eta", "c1", "c2")
+                                                        for j in (1, 2, 3)] + [1.0])
     feasible = [t for t in res.study.trials if t.state == optuna.trial.TrialState.COMPLETE
                 and all(v <= 0 for k, v in t.constraints.items() if not k.isdigit())]
     assert res.best_trial.value == min(t.value for t in feasible)
     assert res.problem == Problem(controller="bsmc", scenarios=(2,)) and len(res.study.trials) == 60
-    assert any("[" in c for c in res.verdict.columns)  # units in the column names
+    v = res.verdict  # data: SI numbers, a unit column, stable column names
+    assert list(v.columns) == ["scenario", "metric", "joint", "unit", "value", "baseline", "bound", "verdict"]
+    ise = v[v["metric"] == "ise"].iloc[0]
+    assert ise["unit"] == "rad^2 s" and ise["value"] == pytest.approx(res.best_trial.value, rel=1e-3)
+    assert (v["verdict"] != "violated").all() and any("[" in c for c in res.verdict_table().columns)
     np.testing.assert_allclose(head["t"], np.arange(5) * 1e-3)
     # the trial's own cost (ode, tracked) against this replay (reduced, dense): the same model to ~1e-6
     assert run.cost("ise") == pytest.approx(res.best_trial.user_attrs["cost_s2"], rel=1e-4)
@@ -54,7 +61,7 @@ def test_tune_and_simulate_from_a_script_leave_no_trace(tmp_path, monkeypatch, c
     capfd.readouterr()
     assert simulate_main(["--gains", str(path), "--scenario", "2"]) == 0
     printed = printed_verdict(capfd.readouterr().out)
-    rows = {(r["metric"], str(r["joint"])): r for r in res.verdict_rows if r["joint"] != "all"}
+    rows = {(r["metric"], str(r["joint"])): r for r in res.verdict_rows if r["joint"] != "all"}  # the raw rows
     assert rows and set(rows) <= set(printed)
     for key, r in rows.items():
         assert printed[key]["verdict"] == r["verdict"], key

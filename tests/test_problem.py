@@ -21,7 +21,6 @@ def test_every_field_is_a_flag_of_the_search_and_reaches_the_config_and_the_yaml
     flags = problem_flags()[name]
     assert flags and set(flags) <= option_strings(build_parser()), (name, flags)
     p = Problem(controller="pd", scenarios=(1,))
-    assert name in {f.name for f in dataclasses.fields(p)}
     stored = {"disturbance_seed": "seed_disturbance"}.get(name, name)
     assert stored in p.config()
     in_yaml = {"requirements": "requirements_stated", "robust_cvar": "robust", "robust_seed": "robust",

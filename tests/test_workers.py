@@ -229,20 +229,22 @@ def test_reap_stale_fails_trials_without_a_recent_heartbeat(journal):
 
 
 def test_reap_stale_judges_a_trial_without_heartbeat_by_its_storage(journal, tmp_path):
-    """A RUNNING trial with no `heartbeat` attribute: on the journal it counts as dead once it is older than
-    grace; on an RDB storage it beats through Optuna's own heartbeat table and is left to Optuna. (The
-    check once looked at the study's internal storage, which Optuna wraps in a cache, and took the RDB
-    trial for a journal one.)"""
+    """A RUNNING trial with no `heartbeat` attribute (asked, not beaten yet): on the journal it counts as dead once
+    it is older than grace; so it does on an RDB storage when this tool's run asked for it (its `run_id`), while
+    an RDB trial without a run id, an earlier version's that beat through Optuna's own heartbeat table, is left
+    alone. (The check once looked at the study's internal storage, which Optuna wraps in a cache, and took the
+    RDB trial for a journal one.)"""
     study, storage = journal
     j = running_trial(study, run_id="run-x", host="h", pid=31)
-    rdb = open_storage(f"sqlite:///{tmp_path / 'r.db'}", heartbeat_interval=1, grace_period=2)
+    rdb = open_storage(f"sqlite:///{tmp_path / 'r.db'}")
     rstudy = optuna.create_study(study_name="reap", storage=rdb)
-    r = running_trial(rstudy, run_id="run-x", host="h", pid=32)
-    time.sleep(0.05)
+    old = running_trial(rstudy, host="h", pid=32)
+    mine = running_trial(rstudy, run_id="run-x", host="h", pid=33)
+    time.sleep(0.05)  # older than the grace of 0.01 s below (a lower bound on age, not a speed bound)
     assert reap_stale(study, storage, grace=0.01) == 1
     assert states(study) == {j: (TrialState.FAIL, heartbeat_reason(0.01, 31, "h"))}
-    assert reap_stale(rstudy, rdb, grace=0.01) == 0
-    assert states(rstudy) == {r: (TrialState.RUNNING, None)}
+    assert reap_stale(rstudy, rdb, grace=0.01) == 1
+    assert states(rstudy) == {old: (TrialState.RUNNING, None), mine: (TrialState.FAIL, heartbeat_reason(0.01, 33, "h"))}
 
 
 @needs_pg
@@ -253,7 +255,7 @@ def test_workers_exact_total_postgres(tmp_path, cli_env, workers):
 
 @needs_pg
 def test_sigkill_worker_postgres_heartbeat(tmp_path, cli_env):
-    run_sigkill(PG, tmp_path, cli_env, n=30)  # each trial writes about 35 records to the server
+    run_sigkill(PG, tmp_path, cli_env)
 
 
 def test_derived_seeds_differ_per_worker_and_are_the_same_in_every_process(cli_env):

@@ -73,7 +73,7 @@ class SearchConfig:
 
     scenarios: tuple[int, ...]
     controller: str = "bsmc"
-    trials: int = 200  # new trials this job runs (0: export the current best only)
+    trials: int = RUN.trials  # new trials this job runs (0: export the current best only)
     total: int | None = None  # instead of trials: run until the study holds this many trials
     timeout: float | None = None  # s
     sampler: str | None = None  # tpe (nsga2 with multi_objective)
@@ -88,9 +88,9 @@ class SearchConfig:
     summary: bool = True  # replay baseline and best for the verdict table
     robust: int = 0
     robust_cvar: float | None = None
-    workers: int = 1
-    heartbeat: float = 2.0  # s
-    grace: float = 10.0  # s
+    workers: int = RUN.workers
+    heartbeat: float = RUN.heartbeat  # s
+    grace: float = RUN.grace  # s
     formulation: str = "ode"
     trajectory: str = "figure8"
     start: str = "home"
@@ -335,8 +335,18 @@ class TuningResult:
 
     @property
     def verdict(self) -> pd.DataFrame | None:
-        """The verdict table: each requirement and metric, the exported trial against the baseline (units in
-        the column names); None without a replay."""
+        """The verdict as data: one row per requirement and metric (the cost first), the exported trial's value
+        against the baseline's and the bound (NaN: none), numbers in SI units (`unit` names it), and the verdict
+        (better, same, worse, violated); None without a replay. `verdict_table()` is the printed form."""
+        if self.verdict_rows is None or self.exported is None:
+            return None
+        label = f"trial {self.exported.number}"
+        return pd.DataFrame([{"scenario": r["scenario"], "metric": r["metric"], "joint": r["joint"],
+                              "unit": r["unit"], "value": float(r[label]), "baseline": float(r["baseline"]),
+                              "bound": float(r["bound"]), "verdict": r["verdict"]} for r in self.verdict_rows])
+
+    def verdict_table(self) -> pd.DataFrame | None:
+        """The verdict as the command prints it: shown units in the column names (mrad, ms), rounded."""
         if self.verdict_rows is None or self.exported is None:
             return None
         return verdict_table(self.verdict_rows, f"trial {self.exported.number}")
@@ -457,6 +467,8 @@ def execute(cfg: SearchConfig, stop: GracefulStop, log: Callable[[str], None], c
             interrupted = True
         except SimulationError as exc:
             log(f"verdict table skipped: the replay failed ({exc})")
+    if best is not None and replay_violates(rows):
+        closest = best  # feasible in the tuner, not in the replay: the closest there is
     return TuningResult(problem, study, best, closest, rows, interrupted, stop.aborted, wall, n_run, refine_wall,
                         budget, cfg.storage if shared else "in memory", obj)
 

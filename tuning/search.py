@@ -138,14 +138,14 @@ def build_parser(problem_cls: type[Problem] = Problem) -> ArgumentParser:
     """The run options, then every field of `problem_cls` (tuning/problem.py) as its options."""
     ap = ArgumentParser(prog="python -m tuning.search", description=__doc__.splitlines()[0])
     n = ap.add_mutually_exclusive_group()
-    n.add_argument("--trials", type=int, default=200, metavar="N",
+    n.add_argument("--trials", type=int, default=RUN.trials, metavar="N",
                    help="new trials this command runs, in total (0: export only; --refine adds its own trials)")
     n.add_argument("--total", type=int, default=None, metavar="N",
                    help="run until the study holds N trials in total (finishes an interrupted job)")
     ap.add_argument("--timeout", type=float, default=None, metavar="S",
                     help="stop after this many seconds (default: no limit): the search's trials, and a --refine "
                          "after them (the search then gets what --refine-time leaves, by default half)")
-    ap.add_argument("--sampler", choices=SAMPLERS, default=None,
+    ap.add_argument("--sampler", choices=SAMPLERS, default=RUN.sampler,
                     help="Optuna sampler (default tpe; nsga2 with --multi-objective)")
     ap.add_argument("--seed", type=int, default=None,
                     help="seed of the sampler, and of the random disturbance and the robust draws unless "
@@ -158,12 +158,13 @@ def build_parser(problem_cls: type[Problem] = Problem) -> ArgumentParser:
                     help="gains YAML to write (default runs/<study>.yaml; <name>.infeasible.yaml when no trial "
                          "meets the requirements)")
     ap.add_argument("--no-summary", action="store_true", help="skip the baseline-against-best replay table")
-    ap.add_argument("--workers", type=int, default=1, metavar="N",
+    ap.add_argument("--workers", type=int, default=RUN.workers, metavar="N",
                     help="worker processes on this machine (each its own integrator)")
-    ap.add_argument("--heartbeat", type=float, default=2.0, metavar="S", help="seconds between worker heartbeats")
-    ap.add_argument("--grace", type=float, default=10.0, metavar="S",
+    ap.add_argument("--heartbeat", type=float, default=RUN.heartbeat, metavar="S",
+                    help="seconds between worker heartbeats")
+    ap.add_argument("--grace", type=float, default=RUN.grace, metavar="S",
                     help="seconds without a heartbeat before a RUNNING trial counts as dead and is marked FAIL")
-    ap.add_argument("--refine", nargs="?", const=1, default=0, type=int, metavar="N",
+    ap.add_argument("--refine", nargs="?", const=1, default=RUN.refine, type=int, metavar="N",
                     help="after the search, refine the best N feasible trials with IPOPT on smooth forms of the cost "
                          "and requirements, each refined point a trial of the study (N = 1 without a number; "
                          "0: off; scenarios 1 and 2 only; docs/refine.md)")

@@ -153,6 +153,7 @@ class GracefulStop:
     def simulating(self):
         if self.aborted:
             raise KeyboardInterrupt
+        self._sim_thread = threading.get_ident()  # the only thread an abort may be raised in
         self.in_simulation = True
         try:
             yield
@@ -184,8 +185,9 @@ class GracefulStop:
         simulation of this thread). A caller with its own signal handling, or a GUI's stop button, calls this."""
         if self.requested:
             self.aborted = True
-            if self.in_simulation and threading.current_thread() is threading.main_thread():
+            if self.in_simulation and getattr(self, "_sim_thread", None) == threading.get_ident():
                 raise KeyboardInterrupt  # CasADi turns it into a failed IDAS call
+            # from another thread: the running simulation sees `aborted` when it returns (simulating's check)
             return
         self.requested = True
 
@@ -196,6 +198,3 @@ class GracefulStop:
         if first and not self.quiet:
             print("\nstopping after the running trial (press Ctrl-C again to abort it)", file=sys.stderr, flush=True)
 
-    def callback(self, study: optuna.Study, trial: optuna.trial.FrozenTrial) -> None:
-        if self.requested:
-            study.stop()

@@ -3,11 +3,12 @@
 - Exact totals: every worker claims a trial slot from one shared counter before it
   asks Optuna for a trial, so `--trials N` is exact over all workers (Optuna's
   MaxTrialsCallback would overshoot by up to N - 1).
-- Liveness: every trial records host, pid and this command's run id. With the RDB
-  storages (PostgreSQL, SQLite) Optuna's heartbeat marks a dead worker's trial FAIL;
-  the journal storage has none, so a thread here writes a `heartbeat` time into the
-  trial's user attributes, and every worker, before each trial, marks FAIL the
-  RUNNING trials whose heartbeat is older than the grace period.
+- Liveness: every trial records host, pid and this command's run id. On every shared
+  storage (journal, PostgreSQL, SQLite) a thread here writes a `heartbeat` time into
+  the trial's user attributes, and every worker, before each trial, marks FAIL the
+  RUNNING trials whose heartbeat is older than the grace period. Trials run through
+  Optuna's ask and tell (no logging, no warnings filters), so Optuna's own RDB
+  heartbeat, which lives in its optimize loop, is not used.
 - The final step of the command marks FAIL this run's trials still RUNNING (its
   workers are all gone by then) and runs any slots a dead worker never used.
 """
@@ -55,7 +56,7 @@ class RunSpec:
     n_existing: int
     multi_objective: bool
     run_id: str
-    heartbeat: float = 2.0  # s, between heartbeats
+    heartbeat: float = 2.0  # s, between heartbeats (the run sets it; tuning.job.RUN holds the default)
     grace: float = 10.0  # s, without a heartbeat before a RUNNING trial counts as dead
     n_params: int = 12
 
@@ -89,8 +90,8 @@ def reap_stale(study: optuna.Study, storage: BaseStorage, grace: float, run_id: 
     """Mark FAIL the RUNNING trials whose worker stopped beating more than `grace` s ago,
     and (with run_id) every RUNNING trial of that run, whose workers have all exited.
     `storage` is the one the study was opened on (not the wrapper Optuna keeps inside the study).
-    A trial without the `heartbeat` attribute is judged by its start on the journal; on an RDB storage it is
-    left alone (an earlier version of the tool beat through Optuna's own heartbeat table there)."""
+    A trial without the `heartbeat` attribute is judged by its start, except an RDB trial without this tool's
+    `run_id`: an earlier version's, which beat through Optuna's own heartbeat table and is left to it."""
     rdb = isinstance(storage, RDBStorage)
     study_id = storage.get_study_id_from_name(study.study_name)
     n = 0
@@ -101,9 +102,9 @@ def reap_stale(study: optuna.Study, storage: BaseStorage, grace: float, run_id: 
             n += _fail(storage, study_id, t, "its worker exited before finishing it")
             continue
         beat = ua.get("heartbeat")
-        if beat is None:
+        if beat is None:  # not beaten yet (just asked), or on an RDB storage an earlier version's trial
             start = t.datetime_start.timestamp() if t.datetime_start else now
-            stale = now - start > grace and not rdb  # an RDB trial beats through Optuna's own heartbeat
+            stale = now - start > grace and (not rdb or "run_id" in ua)
         else:
             stale = now - float(beat) > grace
         if stale:
@@ -167,14 +168,13 @@ def run_trials(study: optuna.Study, storage: BaseStorage, spec: RunSpec, claim: 
             if stop.aborted:
                 raise KeyboardInterrupt from None
         except BaseException as exc:  # an abort (KeyboardInterrupt) or a bug: the trial fails, the error goes on
-            if _tell(study, trial, number, spec, state=TrialState.FAIL) and isinstance(exc, Exception):
+            if _tell(study, trial, number, spec, state=TrialState.FAIL) is None and isinstance(exc, Exception) \
+                    and was_reaped(study, number):
                 return  # it came from writing to the trial another worker had reaped meanwhile: said, go on
             raise
         else:
-            _tell(study, trial, number, spec, values=values)
-        if callbacks:
-            frozen = study.get_trials(deepcopy=False)[number]  # numbers index a study's trials
-            for cb in callbacks:
+            frozen = _tell(study, trial, number, spec, values=values)
+            for cb in callbacks:  # outside Optuna's optimize: a callback stops the run with stop.request()
                 cb(study, frozen)
 
     try:
@@ -190,18 +190,17 @@ def run_trials(study: optuna.Study, storage: BaseStorage, spec: RunSpec, claim: 
     return stop.requested
 
 
-def _tell(study: optuna.Study, trial: optuna.Trial, number: int, spec: RunSpec, **kw) -> bool:
-    """Tell the trial's end. If another worker reaped it meanwhile (Optuna refuses the tell), say so and return
-    True: the caller goes on."""
+def _tell(study: optuna.Study, trial: optuna.Trial, number: int, spec: RunSpec, **kw):
+    """Tell the trial's end and return its FrozenTrial. If another worker reaped it meanwhile (Optuna refuses the
+    tell), say so and return None: the caller goes on."""
     try:
-        study.tell(trial, **kw)
-        return False
+        return study.tell(trial, **kw)
     except (ValueError, RuntimeError):
         if not was_reaped(study, number):
             raise
         print(f"warning: trial {number} (pid {os.getpid()}) was marked FAIL by another worker while it ran (no "
               f"heartbeat for {spec.grace:g} s: a stopped or suspended process?); going on", file=sys.stderr)
-        return True
+        return None
 
 
 def was_reaped(study: optuna.Study, number: int | None) -> bool:
