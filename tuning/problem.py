@@ -25,7 +25,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from controllers import CONTROLLERS, get_controller
+from controllers import CONTROLLERS
 from controllers.closed_loop import START_POSES
 from model.dae import FORMULATIONS
 from model.disturbances import DISTURBANCE_KINDS
@@ -412,7 +412,3 @@ def flag_of(cls: type[Problem], name: str) -> str:
 def problem_flags(cls: type[Problem] = Problem) -> dict[str, tuple[str, ...]]:
     """field -> the flags that set it."""
     return {f.name: f.metadata["cli"].flags for f in dataclasses.fields(cls)}
-
-
-def check_controller(name: str) -> None:
-    get_controller(name)

@@ -61,10 +61,6 @@ class RunSpec:
     n_params: int = 12
 
 
-def is_rdb(url: str) -> bool:
-    return url.startswith(("sqlite:", "postgresql", "mysql"))
-
-
 def open_study(spec: RunSpec, worker: int = 0, storage: BaseStorage | None = None) -> tuple[optuna.Study, BaseStorage]:
     """The study with this worker's sampler, and the storage it was opened on (the reaper writes to other
     processes' trials through the storage's public API); `storage`: one already open (an in-memory one)."""
