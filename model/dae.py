@@ -10,11 +10,14 @@ from __future__ import annotations
 
 import atexit
 import contextlib
+import ctypes
 import os
 import shlex
 import shutil
 import sys
 import tempfile
+import threading
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -241,30 +244,61 @@ def c_compiler_available() -> bool:
     return shutil.which("gcc") is not None
 
 
-@contextlib.contextmanager
-def _in_jit_dir(opts: dict):
-    """CasADi writes an integrator's generated C source (jit_tmp.c) into the current directory,
-    whatever its JIT folder option says: build inside that folder, so that nothing lands in the
-    caller's directory and parallel builds never share one file."""
-    folder = opts.get("jit_options", {}).get("directory") if opts.get("jit") else None
-    if not folder:
-        yield
-        return
-    old = os.getcwd()
-    os.chdir(folder)
+_CLONE_FS = 0x00000200  # unshare(2): this thread's cwd, root and umask no longer shared with the process
+
+
+def _own_cwd() -> bool:
+    """Give the calling thread a working folder of its own (Linux); False where that is not possible."""
     try:
-        yield
-    finally:
-        os.chdir(old)
+        libc = ctypes.CDLL(None, use_errno=True)
+        return libc.unshare(_CLONE_FS) == 0
+    except (OSError, AttributeError):
+        return False
 
 
-@contextlib.contextmanager
-def scratch_cwd(prefix: str = "delta-"):
-    """Run in a fresh temporary folder. The derivative integrators CasADi builds on demand (for a jacobian,
-    forward or reverse sensitivities) are JIT-compiled outside make_integrator and write their generated C
-    source (jit_tmp.c) into the current directory: build and call them from here, never the caller's folder."""
-    with tempfile.TemporaryDirectory(prefix=prefix) as folder, contextlib.chdir(folder):
-        yield
+def in_folder(folder: str | os.PathLike, fn, *args, **kwargs):
+    """fn(*args, **kwargs) with `folder` as its working folder, leaving the caller's (and every other thread's)
+    working folder alone.
+
+    CasADi writes an integrator's generated C source (jit_tmp.c) into the current folder whatever its JIT folder
+    option says, and so do the derivative integrators it builds for a Jacobian or sensitivities. The call runs in
+    a short-lived thread whose working folder is its own (unshare CLONE_FS); its result or exception is the
+    caller's. Where a thread cannot have its own folder (not Linux), the process changes folder for the call.
+
+    Returns
+    -------
+    object
+        What fn returns.
+    """
+    out: dict = {}
+
+    def body() -> None:
+        try:
+            if not _own_cwd():
+                out["shared"] = True
+                return
+            os.chdir(folder)
+            out["value"] = fn(*args, **kwargs)
+        except BaseException as exc:  # handed to the caller
+            out["error"] = exc
+
+    t = threading.Thread(target=body, name="delta-jit-build", daemon=True)
+    t.start()
+    t.join()
+    if out.get("shared"):
+        with contextlib.chdir(folder):
+            return fn(*args, **kwargs)
+    if "error" in out:
+        raise out["error"]
+    return out["value"]
+
+
+def in_scratch(fn, *args, prefix: str = "delta-", **kwargs):
+    """fn(*args, **kwargs) in a fresh temporary working folder, removed afterwards (see `in_folder`). Build the
+    functions that hold derivatives of an integrator (a Jacobian, forward or reverse sensitivities) this way: CasADi
+    JIT-compiles the derivative integrators as it builds them, outside make_integrator."""
+    with tempfile.TemporaryDirectory(prefix=prefix) as folder:
+        return in_folder(folder, fn, *args, **kwargs)
 
 
 def compiled(f: ca.Function, options: IntegratorOptions) -> ca.Function:
@@ -273,8 +307,8 @@ def compiled(f: ca.Function, options: IntegratorOptions) -> ca.Function:
         jit = {k: v for k, v in options.casadi(jit=True).items()
                if k in ("jit", "compiler", "jit_temp_suffix", "jit_cleanup", "jit_options")}
         try:
-            with _in_jit_dir(jit):
-                return ca.Function(f.name(), f.sx_in(), f.call(f.sx_in()), f.name_in(), f.name_out(), jit)
+            return in_folder(jit["jit_options"]["directory"], ca.Function, f.name(), f.sx_in(), f.call(f.sx_in()),
+                             f.name_in(), f.name_out(), jit)
         except RuntimeError:
             _jit_failed(f.name())
     else:
@@ -285,10 +319,14 @@ def compiled(f: ca.Function, options: IntegratorOptions) -> ca.Function:
 _WARNED: set[str] = set()
 
 
+class JitWarning(RuntimeWarning):
+    """The JIT was asked for but is not used: no C compiler, or a compilation failed (the graph runs interpreted)."""
+
+
 def _warn_once(key: str, text: str) -> None:
-    if key not in _WARNED:
+    if key not in _WARNED:  # once per process, not per build
         _WARNED.add(key)
-        print(f"warning: {text}", file=sys.stderr)
+        warnings.warn(text, JitWarning, stacklevel=4)
 
 
 def _jit_off(options: IntegratorOptions) -> None:
@@ -322,8 +360,7 @@ def make_integrator(name: str, dae: dict, grid: list[float], options: Integrator
     if options.jit and c_compiler_available():
         try:
             o = opts(True)
-            with _in_jit_dir(o):
-                return ca.integrator(name, solver, dae, 0.0, grid, o)
+            return in_folder(o["jit_options"]["directory"], ca.integrator, name, solver, dae, 0.0, grid, o)
         except RuntimeError:
             _jit_failed(name)
     else:

@@ -26,7 +26,7 @@ from controllers import get_controller
 from controllers.base import Gains
 from controllers.closed_loop import START_POSES, ClosedLoop, SimulationError
 from controllers.results import QUAD_NAMES, SETTLE_AFTER
-from model.dae import IntegratorOptions, scratch_cwd
+from model.dae import IntegratorOptions, in_scratch
 from model.disturbances import DisturbanceSpec
 from model.errors import InputError
 from model.params import write_text_atomic
@@ -204,15 +204,17 @@ class Sensitivity:
         self.x0 = self.loop.initial_state(start, self.p0)[0]  # ode: the pose only, no phys dependence
         # the public uniform grid at 1 s steps: column 0 is t = SETTLE_AFTER = 1 s, the last one the horizon
         p = ca.MX.sym("p", self.loop.layout.size)
-        with scratch_cwd("delta-sens-"):  # the derivative integrators are built (and JIT-compiled) here
-            y = self._integrals(self.loop.integrator(self.duration, SETTLE_AFTER)(x0=self.x0, p=p)["qf"])
-            self._dy = ca.Function("dy", [p], [y, ca.jacobian(y[:4], p)])
-            self._y = ca.Function("y", [p], [y])
-            y_fd = self._integrals(self.fd_loop.integrator(self.duration, SETTLE_AFTER)(x0=self.x0, p=p)["qf"])
-            self._y_fd = ca.Function("y_fd", [p], [y_fd])
+        in_scratch(self._build, p, prefix="delta-sens-")  # the derivative integrators are JIT-compiled as built
         self.directions = gain_directions(self.loop, self.gains) + plant_directions(self.loop, self.scenario)
         self.D = np.column_stack([d.vector for d in self.directions])  # (np, rows)
         self.times = {"build": time.perf_counter() - t0}
+
+    def _build(self, p: ca.MX) -> None:
+        y = self._integrals(self.loop.integrator(self.duration, SETTLE_AFTER)(x0=self.x0, p=p)["qf"])
+        self._dy = ca.Function("dy", [p], [y, ca.jacobian(y[:4], p)])
+        self._y = ca.Function("y", [p], [y])
+        y_fd = self._integrals(self.fd_loop.integrator(self.duration, SETTLE_AFTER)(x0=self.x0, p=p)["qf"])
+        self._y_fd = ca.Function("y_fd", [p], [y_fd])
 
     @staticmethod
     def _integrals(qf: ca.MX) -> ca.MX:
@@ -232,8 +234,7 @@ class Sensitivity:
 
     def _call(self, fn: ca.Function, p: np.ndarray):
         try:
-            with scratch_cwd("delta-sens-"):
-                out = fn(p)
+            out = in_scratch(fn, p, prefix="delta-sens-")
         except RuntimeError as exc:
             msg = str(exc).strip().splitlines()[-1]
             raise SimulationError(f"{self.controller} in scenario {self.scenario.number}: integrator failed "

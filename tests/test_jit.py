@@ -1,9 +1,12 @@
+import warnings
+
 import numpy as np
+import pytest
 
 import model.dae as dae
 from controllers.closed_loop import ClosedLoop
 from model.dae import IntegratorOptions
-from model.scenarios import LoopSettings
+from model.scenarios import LoopSettings, get_scenario
 
 
 def test_jit_and_interpreted_runs_agree(loops):
@@ -17,21 +20,25 @@ def test_jit_and_interpreted_runs_agree(loops):
 def test_falls_back_without_a_compiler_and_says_so_once(monkeypatch, capfd):
     monkeypatch.setattr(dae, "c_compiler_available", lambda: False)
     monkeypatch.setattr(dae, "_WARNED", set())
-    loop = ClosedLoop("pd")
-    r = loop.run(scenario=1, duration=0.5)
-    assert np.isfinite(r.cost())
-    ClosedLoop("bsp").run(scenario=1, duration=0.5)
-    err = capfd.readouterr().err
-    assert err.count("no C compiler") == 1 and "4.5x slower" in err  # once per process, not per build
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        loop = ClosedLoop("pd")
+        r = loop.run(scenario=1, duration=0.5)
+        assert np.isfinite(r.cost())
+        ClosedLoop("bsp").run(scenario=1, duration=0.5)
+    jit = [w for w in seen if issubclass(w.category, dae.JitWarning)]
+    assert len(jit) == 1 and "no C compiler" in str(jit[0].message)  # once per process, not per build
+    assert "4.5x slower" in str(jit[0].message)
+    assert capfd.readouterr().err == ""  # a library warning, not a print
     assert "JIT off (no C compiler)" in dae.jit_status()
 
 
-def test_falls_back_when_compilation_fails_and_says_so(monkeypatch, tmp_path, capfd):
+def test_falls_back_when_compilation_fails_and_says_so(monkeypatch, tmp_path):
     monkeypatch.setattr(dae, "JIT_CACHE_SCRIPT", tmp_path / "missing.py")  # the compiler command fails
     monkeypatch.setattr(dae, "_WARNED", set())
     loop = ClosedLoop("pd")
-    assert np.isfinite(loop.run(scenario=1, duration=0.5).cost())
-    assert "JIT compilation" in capfd.readouterr().err
+    with pytest.warns(dae.JitWarning, match="JIT compilation"):
+        assert np.isfinite(loop.run(scenario=1, duration=0.5).cost())
     assert "fell back" in dae.jit_status()
 
 
@@ -65,3 +72,36 @@ def test_cache_serves_a_second_build(tmp_path, monkeypatch):
     loop.integrator(1.0)
     assert objs[0].stat().st_mtime_ns == mtime and len(list(tmp_path.glob("*.o"))) == 1
     assert np.isfinite(loop.run(scenario=1, duration=1.0).cost())
+
+
+def test_a_jit_build_leaves_every_threads_working_folder_alone(tmp_path, monkeypatch):
+    """CasADi writes an integrator's C source (and its derivative integrators') into the working folder: the build
+    runs where that is its own folder, so another thread of the caller never sees the working folder change, and
+    nothing lands in it."""
+    import os
+    import threading
+
+    import casadi as ca
+
+    monkeypatch.chdir(tmp_path)
+    seen: set[str] = set()
+    done = threading.Event()
+
+    def watch() -> None:
+        while not done.is_set():
+            seen.add(os.getcwd())
+
+    watcher = threading.Thread(target=watch)
+    watcher.start()
+    try:
+        loop = ClosedLoop("ctc")
+        F = loop.integrator(0.37)  # a horizon no other test builds: a new integrator, its source written
+        p = ca.MX.sym("p", loop.layout.size)
+        x0 = loop.initial_state("home", loop.parameters(loop.gains_cls(), get_scenario(1)))[0]
+        dae.in_scratch(lambda: ca.Function("g", [p], [ca.jacobian(F(x0=x0, p=p)["qf"][0], p)]))
+    finally:
+        done.set()
+        watcher.join()
+    assert seen == {str(tmp_path)}
+    assert list(tmp_path.iterdir()) == []
+    assert os.getcwd() == str(tmp_path)

@@ -11,7 +11,7 @@ from optuna.trial import TrialState
 from oracles import best_feasible, is_feasible, named
 
 import tuning.refine as refine_mod
-from model.dae import IntegratorOptions, scratch_cwd
+from model.dae import IntegratorOptions
 from tuning import search
 from tuning.cli import run_cli
 from tuning.gains_io import load_gains
@@ -53,8 +53,7 @@ def _state(problem: SmoothProblem) -> dict:
 
 @pytest.fixture(scope="module")
 def _bsmc_model(bsmc_obj) -> tuple[SmoothProblem, dict]:
-    with scratch_cwd("delta-test-refine-"):
-        problem = SmoothProblem(bsmc_obj)  # the model refine() builds: OPTIONS
+    problem = SmoothProblem(bsmc_obj)  # the model refine() builds: OPTIONS
     return problem, _state(problem)
 
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import warnings
 from collections.abc import Callable
 
 from controllers import CONTROLLERS
@@ -103,8 +104,18 @@ class ArgumentParser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
+def _one_line(message, category, filename, lineno, file=None, line=None) -> None:
+    print(f"warning: {message}", file=sys.stderr if file is None else file)
+
+
 def run_cli(main: Callable[[list[str] | None], int], argv: list[str] | None = None) -> int:
-    """Map exceptions to one-line messages: bad input -> 2, failed run -> 1."""
+    """Map exceptions to one-line messages: bad input -> 2, failed run -> 1; warnings print as one line."""
+    with warnings.catch_warnings():
+        warnings.showwarning = _one_line
+        return _run(main, argv)
+
+
+def _run(main: Callable[[list[str] | None], int], argv: list[str] | None) -> int:
     try:
         return main(argv)
     except InputError as exc:  # validation: parameters, gains, drive, requirements, storage URLs, output paths

@@ -42,7 +42,7 @@ from optuna.trial import TrialState
 from controllers import get_controller
 from controllers.closed_loop import TRACK_DT, ClosedLoop
 from controllers.results import QUAD_NAMES, SETTLE_AFTER
-from model.dae import IntegratorOptions, scratch_cwd
+from model.dae import IntegratorOptions, in_scratch
 from model.errors import InputError
 from model.scenarios import get_scenario
 
@@ -252,6 +252,11 @@ class SmoothProblem:
     rows: list[Row] = field(init=False)
 
     def __post_init__(self) -> None:
+        # CasADi JIT-compiles the derivative integrators as the Jacobian is built, writing their C source into the
+        # working folder: build in a scratch folder of the build's own, not the caller's
+        in_scratch(self._build, prefix="delta-refine-")
+
+    def _build(self) -> None:
         obj = self.obj
         check_refine(1, obj.scenarios, False, obj.robust, obj.drive)
         space = SPACES[obj.controller]
@@ -509,9 +514,7 @@ def refine_from(problem: SmoothProblem, start: optuna.trial.FrozenTrial, run_tri
     x_start = problem.x_of(start.params)
     reserve = MAX_TRIALS * trial_seconds(start)  # the candidates' trials after IPOPT
     try:
-        # derivative integrators are JIT-compiled on first use and write jit_tmp.c into the cwd: not the caller's
-        with scratch_cwd("delta-refine-"):
-            res = solve(problem, x_start, stop, until=until - reserve)
+        res = solve(problem, x_start, stop, until=until - reserve)
     except RuntimeError as exc:  # OutOfTime too
         out.wall = time.perf_counter() - t0
         why = (f"no time for an IPOPT iteration in its budget ({exc}; {limit})" if isinstance(exc, OutOfTime)
@@ -589,8 +592,7 @@ def refine(obj: Objective, study: optuna.Study, n: int, run_trial: RunTrial, log
         return []
     note = ""
     if problem is None:
-        with scratch_cwd("delta-refine-"):
-            problem = SmoothProblem(obj)
+        problem = SmoothProblem(obj)
         note = f" (smooth model built in {time.perf_counter() - t_begin:.1f} s"
         note += ")" if budget is None else f" of the budget of {budget:.1f} s)"
     outcomes = []
