@@ -7,18 +7,81 @@ server, a solver that fails) is exit code 1, whatever its Python type.
 
 from __future__ import annotations
 
+import copy
+import re
+from collections.abc import Mapping
 
-class InputError(ValueError):
-    """Bad input: the message names the field (or flag) and what was expected."""
+
+class _Named:
+    """An error whose message names fields or arguments (`names`), which a command can say in its own terms."""
+
+    def __init__(self, message: str = "", names: tuple[str, ...] = ()) -> None:
+        super().__init__(message)
+        self.names = tuple(names)
+
+    def in_terms(self, terms: Mapping[str, str]) -> str:
+        """The message with each of its `names` that `terms` knows said as `terms[name]` (e.g. a flag)."""
+        text = str(self)
+        for name in self.names:
+            if name in terms:
+                text = re.sub(rf"(?<![\w-]){re.escape(name)}(?![\w-])", lambda _m, n=name: terms[n], text)
+        return text
+
+    def said_in(self, terms: Mapping[str, str]):
+        """This error (its type and attributes) with the message and names in `terms`."""
+        other = copy.copy(self)
+        other.args = (self.in_terms(terms),)
+        other.names = tuple(terms.get(n, n) for n in self.names)
+        return other
 
 
-class RunError(RuntimeError):
+class InputError(_Named, ValueError):
+    """Bad input: the message names the field and what was expected.
+
+    Parameters
+    ----------
+    message : str
+        One line, starting with the name of the field or argument at fault.
+    names : tuple of str
+        The field or argument names the message uses, so that a command can say them in its own terms
+        (`in_terms`, `said_in`): a CLI maps them to its flags.
+    """
+
+
+class RunError(_Named, RuntimeError):
     """A failure at run time that the user can act on (a solver that failed, a server that cannot be
-    reached); the message names the run or the resource. Exit code 1."""
+    reached); the message names the run or the resource (`names` as for InputError). Exit code 1."""
+
+
+class RunWarning(RuntimeWarning):
+    """Something at run time the user should know but the run survives (a storage hiccup, a trial another worker
+    marked FAIL). A library warns; the commands print it as one line."""
+
+
+def one_line_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """`warnings.showwarning` for the commands: 'warning: <message>' on one line of stderr."""
+    import sys
+
+    print(f"warning: {message}", file=sys.stderr if file is None else file, flush=True)
 
 
 def check_horizon(duration: float, dt: float | None = None, prefix: str = "") -> None:
-    """duration > 0 s, and 0 < dt <= duration when an output step is given (prefix: "--" for flags)."""
+    """Check a run's horizon and output step.
+
+    Parameters
+    ----------
+    duration : float
+        s, must be > 0.
+    dt : float or None, optional
+        Output step, s, must satisfy 0 < dt <= duration; None: not checked.
+    prefix : str, optional
+        Put before the field name in the message ("--" for flags).
+
+    Raises
+    ------
+    InputError
+        If either is not a finite number in its range.
+    """
     import math
 
     if not (isinstance(duration, (int, float)) and math.isfinite(duration) and duration > 0):

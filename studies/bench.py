@@ -27,7 +27,8 @@ from model.errors import InputError
 from model.scenarios import LoopSettings
 from tuning.cli import ArgumentParser, run_cli
 from tuning.objective import Objective, TrialFailed
-from tuning.space import gains_to_params
+from tuning.problem import Problem, add_problem_options, problem_from_args
+from tuning.space import SPACES, gains_to_params
 from tuning.storage import open_storage
 from tuning.study import make_sampler
 from tuning.tables import format_table
@@ -139,8 +140,9 @@ def bench_scaling(repeat: int) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-def bench_workers(n_trials: int, pg_url: str | None) -> pd.DataFrame:
-    """The same BSMC study (scenario 2, TPE) with 1 and 2 worker processes, journal file and PostgreSQL."""
+def bench_workers(n_trials: int, pg_url: str | None, problem: Problem | None = None) -> pd.DataFrame:
+    """The same study (default BSMC, scenario 2; TPE) with 1 and 2 worker processes, journal file and PostgreSQL."""
+    problem = problem or Problem()
     import contextlib
     import io
     import uuid
@@ -156,7 +158,7 @@ def bench_workers(n_trials: int, pg_url: str | None) -> pd.DataFrame:
             for workers in (1, 2):
                 name = f"bench-w{workers}-{uuid.uuid4().hex[:6]}"
                 t0 = time.perf_counter()
-                cfg = SearchConfig(scenarios=(2,), trials=n_trials, workers=workers, seed=0, storage=url,
+                cfg = SearchConfig(problem, trials=n_trials, workers=workers, seed=0, storage=url,
                                    study=name, export=str(Path(tmp) / f"{name}.yaml"), summary=False,
                                    progress=False)
                 with contextlib.redirect_stderr(io.StringIO()):
@@ -278,9 +280,10 @@ def bench_requirements(repeat: int) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-def bench_tuning(n_trials: int) -> pd.DataFrame:
-    """Trials/s of a single-scenario BSMC study (scenario 2, TPE) on three storages."""
-    obj = Objective("bsmc", (2,))
+def bench_tuning(n_trials: int, problem: Problem | None = None) -> pd.DataFrame:
+    """Trials/s of a study (default BSMC, scenario 2; TPE) on three storages."""
+    problem = problem or Problem()
+    obj = problem.objective()
     obj.baseline()
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -290,8 +293,9 @@ def bench_tuning(n_trials: int) -> pd.DataFrame:
             "sqlite": lambda: open_storage(f"sqlite:///{Path(tmp) / 't.db'}"),
         }
         for label, make in storages.items():
-            study = optuna.create_study(storage=make(), sampler=make_sampler("tpe", 0, False, 12))
-            study.enqueue_trial(gains_to_params("bsmc", obj.default_gains))
+            study = optuna.create_study(storage=make(), sampler=make_sampler("tpe", 0, False,
+                                                                             3 * len(SPACES[problem.controller])))
+            study.enqueue_trial(gains_to_params(problem.controller, obj.default_gains))
             t0 = time.perf_counter()
             study.optimize(lambda t: obj(t), n_trials=n_trials, catch=(TrialFailed,))
             wall = time.perf_counter() - t0
@@ -314,7 +318,8 @@ def parse_sections(text: str) -> tuple[str, ...]:
     return tuple(v for v in SECTIONS if v in names)
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser(problem_cls: type[Problem] = Problem) -> ArgumentParser:
+    """The command's options; the Problem's fields come from tuning.problem (COMMANDS says which it sets itself)."""
     ap = ArgumentParser(prog="python -m studies.bench", description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer repeats and trials (under a minute)")
     ap.add_argument("--repeat", type=int, default=None, help="repeats per timing (default 15, quick 5)")
@@ -326,8 +331,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sections", default="all", metavar="LIST",
                     help=f"run only these, comma-separated: {', '.join(SECTIONS)} (default all); the headline "
                          "lines of the others are left out")
+    add_problem_options(ap, problem_cls, command="studies.bench")  # what the tuning and workers sections tune
+    return ap
+
+
+def main(argv: list[str] | None = None, problem_cls: type[Problem] = Problem) -> int:
+    ap = build_parser(problem_cls)
     a = ap.parse_args(argv)
     sections = parse_sections(a.sections)
+    problem = problem_from_args(a, problem_cls)
+    what = "BSMC, scenario 2" if problem == Problem() else f"problem {problem.study_name()}"
     for flag, v in (("--repeat", a.repeat), ("--trials", a.trials)):
         if v is not None and v < 1:  # 0 must not silently mean the default
             raise InputError(f"{flag}: expected at least 1, got {v}")
@@ -365,14 +378,15 @@ def main(argv: list[str] | None = None) -> int:
         req = bench_requirements(repeat)
         print(format_table(req, nan="-"))
     if "tuning" in sections:
-        print(f"\ntuning throughput, {trials} trials, BSMC, scenario 2, TPE", file=sys.stderr)
-        tun = bench_tuning(trials)
+        print(f"\ntuning throughput, {trials} trials, {what}, TPE", file=sys.stderr)
+        tun = bench_tuning(trials, problem)
         print(format_table(tun, nan="-"))
     if "workers" in sections:
         wt = 100 if a.quick else 400
-        print(f"\nparallel workers, {wt}-trial BSMC study, scenario 2, TPE (whole command, worker start-up "
-              "included)", file=sys.stderr)
-        work = bench_workers(wt, None if a.quick else a.postgres)  # PostgreSQL alone takes a minute
+        study_text = "BSMC study, scenario 2" if problem == Problem() else f"study {problem.study_name()}"
+        print(f"\nparallel workers, {wt}-trial {study_text}, TPE (whole command, worker start-up included)",
+              file=sys.stderr)
+        work = bench_workers(wt, None if a.quick else a.postgres, problem)  # PostgreSQL alone takes a minute
         print(format_table(work, nan="-"))
 
     def med(c, s, jit=True, form="reduced"):

@@ -27,8 +27,9 @@ import pandas as pd
 
 from controllers import CONTROLLERS
 from model.errors import InputError
-from tuning.cli import ArgumentParser, add_run_options, drive_overrides, parse_scenario, run_cli
+from tuning.cli import ArgumentParser, drive_overrides, parse_scenario, run_cli
 from tuning.paths import check_output_dir
+from tuning.problem import Problem, add_problem_options, problem_from_args
 from tuning.requirements import parse_requirement
 from tuning.search import SearchConfig, run_search
 from tuning.storage import check_storage
@@ -37,7 +38,8 @@ from tuning.tables import format_table
 from .compare import controller_runs, mark_best, wide_summary, write_table
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser(problem_cls: type[Problem] = Problem) -> ArgumentParser:
+    """The command's options; the Problem's fields come from tuning.problem (COMMANDS says which it sets itself)."""
     ap = ArgumentParser(prog="python -m studies.fair", description=__doc__.splitlines()[0])
     ap.add_argument("--scenarios", nargs="+", type=parse_scenario, default=[1, 2], metavar="N",
                     help="scenarios every controller is tuned and compared on")
@@ -48,14 +50,18 @@ def main(argv: list[str] | None = None) -> int:
     seeds.add_argument("--seed", type=int, default=None, help="a single seed (one search per controller)")
     ap.add_argument("--max-torque", type=float, default=30.0, help="one peak |tau_cmd| limit for all [N m]")
     ap.add_argument("--sampler", default="tpe", choices=("tpe", "nsga2"), help="a sampler that uses constraints")
-    ap.add_argument("--cost", default="ise", choices=("ise", "iae", "itae"), help="tracking cost on e1")
     ap.add_argument("--controllers", nargs="+", default=list(CONTROLLERS), choices=list(CONTROLLERS),
                     help="controllers to tune")
     ap.add_argument("--storage", default="journal:runs/fair-journal.log", metavar="URL", help="Optuna storage")
     ap.add_argument("--out", default="runs/fair", metavar="DIR", help="output folder (YAML, tables)")
     ap.add_argument("--require", action="append", default=[], metavar="REQ",
                     help="a further requirement for every controller, repeatable (e.g. 'rms<=1mrad', quoted)")
-    add_run_options(ap, seed=False)
+    add_problem_options(ap, problem_cls, command="studies.fair")  # the fields it sets itself: COMMANDS
+    return ap
+
+
+def main(argv: list[str] | None = None, problem_cls: type[Problem] = Problem) -> int:
+    ap = build_parser(problem_cls)
     a = ap.parse_args(argv)
     run = {"trajectory": a.trajectory, "start": a.start, "disturbance": a.disturbance,
            "disturbance_scale": a.disturbance_scale}
@@ -67,19 +73,24 @@ def main(argv: list[str] | None = None) -> int:
     check_storage(a.storage)
     check_output_dir(a.out, "--out")  # before any trial is added
     requirements = (parse_requirement("conv=off"), parse_requirement("rms=off"),
-                    *(parse_requirement(r) for r in a.require))
+                    *(parse_requirement(r, "--require") for r in a.require))
     out = Path(a.out)
     scen = [str(s) for s in dict.fromkeys(a.scenarios)]
     seed_list = list(dict.fromkeys(a.seeds or ([a.seed] if a.seed is not None else [1, 2, 3])))
+
+    def problem(controller: str, seed: int) -> Problem:
+        return problem_from_args(a, problem_cls, fixed={
+            "controller": controller, "scenarios": tuple(int(x) for x in scen), "max_torque": a.max_torque,
+            "requirements": requirements, "disturbance_seed": seed, "robust_seed": seed})
+
+    problem(next(iter(dict.fromkeys(a.controllers))), seed_list[0])  # bad input: before any trial
     exported, failed, values = [], [], {}  # values: controller -> [(objective, seed, path)]
     for c in dict.fromkeys(a.controllers):
         for seed in seed_list:
             name = f"fair-{c}-s{'-'.join(scen)}-{a.cost}-max{a.max_torque:g}-seed{seed}"
             path = out / f"{name}.yaml"
-            cfg = SearchConfig(scenarios=tuple(int(x) for x in scen), controller=c, trials=a.trials,
-                               max_torque=a.max_torque, sampler=a.sampler, cost=a.cost, storage=a.storage,
-                               study=name, export=str(path), summary=False, seed=seed, requirements=requirements,
-                               drive=drive, **run)
+            cfg = SearchConfig(problem(c, seed), trials=a.trials, sampler=a.sampler, storage=a.storage, study=name,
+                               export=str(path), summary=False, seed=seed)
             print(f"== {c}, seed {seed}", flush=True)
             res = run_search(cfg)  # its Ctrl-C handling ends with it: a Ctrl-C between searches raises here
             if res.interrupted:

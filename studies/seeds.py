@@ -18,12 +18,12 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from controllers import CONTROLLERS
 from model.errors import InputError
-from tuning.cli import ArgumentParser, parse_scenario, run_cli
-from tuning.objective import COSTS
+from tuning.cli import ArgumentParser, run_cli
+from tuning.job import RUN
 from tuning.paths import check_output_dir, check_output_file
-from tuning.search import SearchConfig, add_requirement_options, parse_requirements, run_search
+from tuning.problem import Problem, add_problem_options, problem_from_args
+from tuning.search import SearchConfig, run_search
 from tuning.tables import format_table
 
 
@@ -76,25 +76,31 @@ def seed_row(seed: int, res) -> dict:
     }
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser(problem_cls: type[Problem] = Problem) -> ArgumentParser:
+    """The command's options; the Problem's fields come from tuning.problem (COMMANDS says which it sets itself)."""
     ap = ArgumentParser(prog="python -m studies.seeds", description=__doc__.splitlines()[0])
-    ap.add_argument("--scenario", type=parse_scenario, nargs="+", required=True, metavar="N",
-                    help="scenarios of the search, as tuning.search --scenario")
     ap.add_argument("--seeds", type=parse_seeds, default=parse_seeds("1-10"), metavar="RANGE",
                     help="seeds, e.g. 1-10 or 1,3,7 (default: 1-10)")
-    ap.add_argument("--controller", default="bsmc", choices=list(CONTROLLERS), help="controller to tune")
-    ap.add_argument("--trials", type=int, default=200, metavar="N", help="trials per seed")
-    ap.add_argument("--cost", choices=COSTS, default="ise", help="tracking cost on e1")
+    ap.add_argument("--trials", type=int, default=RUN.trials, metavar="N", help="trials per seed")
     ap.add_argument("--csv", default=None, metavar="PATH", help="also write the per-seed table here")
     ap.add_argument("--out", default=None, metavar="DIR",
                     help="keep each seed's journal and exported gains here, s<seed>.log and s<seed>.yaml "
                          "(s<seed>.infeasible.yaml when it meets no requirement set); default: a temporary "
                          "folder, removed at the end")
-    add_requirement_options(ap)
+    add_problem_options(ap, problem_cls, command="studies.seeds")  # the fields it sets itself: COMMANDS
+    return ap
+
+
+def main(argv: list[str] | None = None, problem_cls: type[Problem] = Problem) -> int:
+    ap = build_parser(problem_cls)
     a = ap.parse_args(argv)
     if a.trials < 1:
         raise InputError(f"--trials: expected at least 1, got {a.trials}")
-    reqs = parse_requirements(a.require, a.requirements)
+
+    def problem(seed: int) -> Problem:
+        return problem_from_args(a, problem_cls, fixed={"disturbance_seed": seed, "robust_seed": seed})
+
+    problem(a.seeds[0])  # bad input: before any run
     check_output_file(a.csv, "--csv")
     check_output_dir(a.out, "--out")
     if a.out:  # each seed needs a fresh storage: a journal left there would be continued, not restarted
@@ -106,13 +112,13 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     with (contextlib.nullcontext(a.out) if a.out else tempfile.TemporaryDirectory(prefix="delta-seeds-")) as tmp:
         for seed in a.seeds:
-            cfg = SearchConfig(scenarios=tuple(a.scenario), controller=a.controller, trials=a.trials, cost=a.cost,
-                               seed=seed, requirements=reqs, storage=f"journal:{Path(tmp) / f's{seed}.log'}",
+            cfg = SearchConfig(problem(seed), trials=a.trials, seed=seed,
+                               storage=f"journal:{Path(tmp) / f's{seed}.log'}",
                                export=str(Path(tmp) / f"s{seed}.yaml"), progress=False)
             print(f"seed {seed} ...", file=sys.stderr, flush=True)
             rows.append(seed_row(seed, run_search(cfg, log=lambda _: None)))
     df = pd.DataFrame(rows)
-    print(f"{a.controller}, scenarios {' '.join(map(str, a.scenario))}, {a.trials} trials per seed, cost {a.cost}; "
+    print(f"{a.controller}, scenarios {' '.join(map(str, a.scenarios))}, {a.trials} trials per seed, cost {a.cost}; "
           "each seed in a fresh storage; verdicts from a 1 ms replay")
     print(format_table(df))
     ok = df["meets every requirement"] == "yes"

@@ -12,12 +12,13 @@ from optuna.trial import TrialState
 from controllers.results import convergence_time
 from tuning import search
 from tuning.cli import run_cli
+from tuning.problem import Problem
 from tuning.search import SearchConfig, run_search
 
 
 def test_run_search_restores_the_signal_handlers(tmp_path):
     before = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
-    run_search(SearchConfig(scenarios=(1,), controller="pd", trials=2, storage=f"journal:{tmp_path / 'j.log'}",
+    run_search(SearchConfig(Problem(scenarios=(1,), controller="pd"), trials=2, storage=f"journal:{tmp_path / 'j.log'}",
                             export=str(tmp_path / "g.yaml"), summary=False, progress=False), log=lambda _: None)
     assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == before
 

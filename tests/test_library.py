@@ -95,3 +95,58 @@ def test_several_workers_need_a_storage():
         tune(Problem(controller="pd", scenarios=(1,)), n_trials=2, workers=2)
     with pytest.raises(ValueError, match=r"^n_trials: "):
         tune(Problem(controller="pd", scenarios=(1,)), n_trials=-1)
+
+
+@pytest.mark.parametrize("kw, said, flag_said", [
+    ({"n_trials": -1}, "n_trials: expected 0 or more", "--trials: expected 0 or more"),
+    ({"refine_time": 5.0}, "refine_time: only with refine", "--refine-time: only with --refine"),
+    ({"refine": 1, "timeout": 10.0, "refine_time": 10.0}, "refine_time: expected less than timeout",
+     "--refine-time: expected less than --timeout"),
+    ({"storage": "redis://x"}, "storage: unsupported URL", "--storage: unsupported URL"),
+    ({"sampler": "grid"}, "sampler: expected one of", None),  # argparse's choices refuse it on the command line
+])
+def test_the_library_names_its_arguments_and_the_command_its_flags(kw, said, flag_said, capsys):
+    """tune's errors name its own arguments, never a flag; tuning.search says the same error with its flags."""
+    from tuning.search import main
+
+    problem = Problem(controller="pd", scenarios=(1,))
+    with pytest.raises(ValueError) as exc:
+        tune(problem, **kw)
+    assert str(exc.value).startswith(said) and "--" not in str(exc.value), str(exc.value)
+    flags = {"n_trials": "--trials", "refine_time": "--refine-time", "refine": "--refine", "timeout": "--timeout",
+             "storage": "--storage", "sampler": "--sampler"}
+    if flag_said is None:
+        return
+    argv = ["--scenario", "1", "--controller", "pd"]
+    for k, v in kw.items():
+        argv += [flags[k], str(v if not isinstance(v, float) else f"{v:g}")]
+    with pytest.raises(ValueError) as cli_exc:
+        main(argv)
+    assert str(cli_exc.value).startswith(flag_said), str(cli_exc.value)
+
+
+def test_a_problem_takes_a_registered_controller_class_and_refuses_an_unregistered_one():
+    from controllers import Controller, get_controller
+
+    bsmc = get_controller("bsmc")
+    assert Problem(controller=bsmc, scenarios=(2,)) == Problem(controller="bsmc", scenarios=(2,))
+
+    class Mine(bsmc):  # not registered: a study could not find it by name
+        name = "mine"
+
+    with pytest.raises(ValueError, match=r"^controller: .*not registered.*register=True"):
+        Problem(controller=Mine, scenarios=(2,))
+    assert issubclass(Mine, Controller)
+
+
+def test_a_callback_stops_the_run_with_study_stop_as_under_optimize():
+    seen = []
+
+    def cb(study, trial):
+        seen.append(trial.number)
+        if trial.number == 2:
+            study.stop()
+
+    res = tune(Problem(controller="pd", scenarios=(1,), duration=2.0), n_trials=10, seed=1, callbacks=[cb],
+               verdict=False)
+    assert seen == [0, 1, 2] and len(res.study.trials) == 3 and res.interrupted

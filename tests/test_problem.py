@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 import pytest
 import yaml
 
-from tuning.problem import Problem, ProblemError, option, problem_flags
+from tuning.problem import COMMANDS, Problem, ProblemError, option, problem_flags
 from tuning.search import build_parser, config_from_args, main
 from tuning.storage import open_storage
 
@@ -16,10 +16,36 @@ def option_strings(ap) -> set[str]:
     return {s for a in ap._actions for s in a.option_strings}
 
 
+def parsers(cls: type[Problem] = Problem) -> dict:
+    """The parser of each command that tunes, for Problem class `cls`."""
+    import studies.bench
+    import studies.fair
+    import studies.seeds
+    import tuning.search
+
+    return {"tuning.search": tuning.search.build_parser(cls), "studies.fair": studies.fair.build_parser(cls),
+            "studies.seeds": studies.seeds.build_parser(cls), "studies.bench": studies.bench.build_parser(cls)}
+
+
+def test_every_command_that_tunes_declares_what_it_sets_itself():
+    assert set(COMMANDS) == {"tuning.search", "studies.fair", "studies.seeds", "studies.bench"}
+    names = {f.name for f in dataclasses.fields(Problem)}
+    for command, takes in COMMANDS.items():
+        assert set(takes.fixed) <= names and set(takes.defaults) <= names, command
+        assert all(why.strip() for why in takes.fixed.values()), command  # each exception says why
+    assert "controller" in COMMANDS["studies.fair"].fixed  # the issue's own example
+
+
 @pytest.mark.parametrize("name", [f.name for f in dataclasses.fields(Problem)])
 def test_every_field_is_a_flag_of_the_search_and_reaches_the_config_and_the_yaml(name, tmp_path, capsys):
     flags = problem_flags()[name]
-    assert flags and set(flags) <= option_strings(build_parser()), (name, flags)
+    for command, ap in parsers().items():
+        fixed = name in COMMANDS[command].fixed
+        present = set(flags) & option_strings(ap)
+        if fixed:  # the command sets it itself: no flag of the field's own (fair's --max-torque is its own)
+            assert not present or command == "studies.fair", (command, name)
+        else:
+            assert set(flags) <= present, (command, name, flags)
     p = Problem(controller="pd", scenarios=(1,))
     stored = {"disturbance_seed": "seed_disturbance"}.get(name, name)
     assert stored in p.config()
@@ -63,11 +89,11 @@ def test_a_problem_is_frozen_and_hashable():
 def test_seed_maps_onto_the_problems_two_seeds_unless_they_are_given():
     parse = lambda *a: config_from_args(build_parser().parse_args(["--scenario", "2", *a]))  # noqa: E731
     cfg = parse("--seed", "7")
-    assert (cfg.seed, cfg.problem().disturbance_seed, cfg.problem().robust_seed) == (7, 7, 7)
+    assert (cfg.seed, cfg.problem.disturbance_seed, cfg.problem.robust_seed) == (7, 7, 7)
     cfg = parse("--seed", "7", "--robust-seed", "3")
-    assert (cfg.seed, cfg.problem().disturbance_seed, cfg.problem().robust_seed) == (7, 7, 3)
+    assert (cfg.seed, cfg.problem.disturbance_seed, cfg.problem.robust_seed) == (7, 7, 3)
     cfg = parse()
-    assert (cfg.seed, cfg.problem().disturbance_seed, cfg.problem().robust_seed) == (None, 0, 0)
+    assert (cfg.seed, cfg.problem.disturbance_seed, cfg.problem.robust_seed) == (None, 0, 0)
 
 
 @dataclass(frozen=True)
@@ -79,13 +105,21 @@ class WithPayloadGuess(Problem):
 
 
 def test_a_field_added_by_a_subclass_reaches_every_place(tmp_path, capsys):
+    for command, parser in parsers(WithPayloadGuess).items():
+        assert "--payload-guess" in option_strings(parser), command
+        a = parser.parse_args(["--scenario" if command != "studies.fair" else "--scenarios", "1",
+                               "--payload-guess", "0.25"] + (["--trials", "1"] if command == "studies.fair" else []))
+        from tuning.problem import problem_from_args
+
+        fixed = {k: getattr(Problem(scenarios=(1,)), k) for k in COMMANDS[command].fixed}  # what it sets itself
+        p = problem_from_args(a, WithPayloadGuess, fixed=fixed)
+        assert isinstance(p, WithPayloadGuess) and p.payload_guess == 0.25, command
     ap = build_parser(WithPayloadGuess)
-    assert "--payload-guess" in option_strings(ap)
     url = f"journal:{tmp_path / 'j.log'}"
     a = ap.parse_args(["--scenario", "1", "--controller", "pd", "--payload-guess", "0.25", "--trials", "1",
                        "--storage", url, "--export", str(tmp_path / "g.yaml"), "--no-summary"])
     cfg = config_from_args(a, WithPayloadGuess)
-    p = cfg.problem()
+    p = cfg.problem
     assert isinstance(p, WithPayloadGuess) and p.payload_guess == 0.25
     assert p.config()["payload_guess"] == 0.25 and p.tuned()["payload_guess"] == 0.25
     assert p.study_name() == "pd-s1-ise-payload_guess0.25"

@@ -16,6 +16,7 @@ from tuning import search
 from tuning.cli import run_cli
 from tuning.gains_io import load_gains
 from tuning.objective import Objective
+from tuning.problem import Problem
 from tuning.refine import SmoothProblem, refine
 from tuning.search import SearchConfig, run_search
 from tuning.space import gains_to_params, params_to_gains
@@ -223,7 +224,8 @@ def test_a_budget_too_short_for_one_iteration_records_nothing_and_says_so(bsmc_o
     def never(params, attrs):
         raise AssertionError("no trial may be recorded without an IPOPT step")
 
-    [out] = refine(obj, study, 1, never, lines.append, starts=[study.trials[0]], problem=problem, budget=1e-3)
+    [out] = refine(obj, study, 1, never, lines.append, starts=[study.trials[0]], problem=problem, budget=1e-3,
+                   limit="--refine-time")  # what the command passes: its flag (the library's default: refine_time)
     assert not out.improved and out.tried == []
     assert "no time for an IPOPT iteration" in lines[-1] and "--refine-time" in lines[-1]
     assert "the search's best stands" in lines[-1]
@@ -238,12 +240,12 @@ def test_the_default_budget_is_the_search_time_and_never_past_the_timeout():
             datetime_complete=t0 + datetime.timedelta(seconds=secs), params={}, distributions={}, user_attrs=attrs,
             system_attrs={}, intermediate_values={}, trial_id=k))
     assert [refine_mod.trial_seconds(t) for t in study.trials] == [2.0, 3.0, 50.0]
-    cfg = SearchConfig(scenarios=(2,), refine=1)
-    assert search.refine_budget(cfg, study, 17.0) == (17.0, "--refine-time")  # as long as this run's trials took
-    assert search.refine_budget(replace(cfg, refine_time=5.0), study, 17.0) == (5.0, "--refine-time")
-    assert search.refine_budget(replace(cfg, timeout=30.0), study, 17.0) == (13.0, "--timeout")  # what it leaves
-    assert search.refine_budget(replace(cfg, timeout=30.0, refine_time=6.0), study, 17.0) == (6.0, "--refine-time")
-    assert search.refine_budget(cfg, study, None) == (5.0, "--refine-time")  # --trials 0: the search's trials only
+    cfg = SearchConfig(Problem(scenarios=(2,)), refine=1)
+    assert search.refine_budget(cfg, study, 17.0) == (17.0, "refine_time")  # as long as this run's trials took
+    assert search.refine_budget(replace(cfg, refine_time=5.0), study, 17.0) == (5.0, "refine_time")
+    assert search.refine_budget(replace(cfg, timeout=30.0), study, 17.0) == (13.0, "timeout")  # what it leaves
+    assert search.refine_budget(replace(cfg, timeout=30.0, refine_time=6.0), study, 17.0) == (6.0, "refine_time")
+    assert search.refine_budget(cfg, study, None) == (5.0, "refine_time")  # --trials 0: the search's trials only
     # the search's share of --timeout: all of it without --refine, else what --refine-time leaves (half by default)
     assert search.search_time_limit(replace(cfg, refine=0, timeout=600.0)) == 600.0
     assert search.search_time_limit(replace(cfg, timeout=600.0)) == 300.0
@@ -254,7 +256,7 @@ def test_the_default_budget_is_the_search_time_and_never_past_the_timeout():
 def test_refine_with_two_workers_refines_in_the_parent_after_the_workers(tmp_path, monkeypatch, search_model):
     monkeypatch.setattr(refine_mod, "MAX_ITER", 4)
     lines = []
-    res = run_search(SearchConfig(scenarios=(2,), trials=8, workers=2, seed=5, refine=1, refine_time=600.0,
+    res = run_search(SearchConfig(Problem(scenarios=(2,)), trials=8, workers=2, seed=5, refine=1, refine_time=600.0,
                                   storage=f"journal:{tmp_path / 'j.log'}", export=str(tmp_path / "g.yaml"),
                                   progress=False), log=lines.append)
     trials = res.study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
@@ -340,7 +342,7 @@ def test_a_refinement_that_cannot_help_leaves_nothing_feasible_and_says_so(monke
 def test_the_refined_export_is_never_worse_and_is_feasible(tmp_path, monkeypatch, search_model):
     monkeypatch.setattr(refine_mod, "MAX_ITER", 8)
     lines = []
-    res = run_search(SearchConfig(scenarios=(2,), trials=12, seed=3, refine=1, refine_time=600.0,
+    res = run_search(SearchConfig(Problem(scenarios=(2,)), trials=12, seed=3, refine=1, refine_time=600.0,
                                   storage=f"journal:{tmp_path / 'j.log'}", export=str(tmp_path / "g.yaml"),
                                   progress=False), log=lines.append)
     trials = res.study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))

@@ -16,6 +16,7 @@ import yaml
 from optuna.trial import TrialState
 from oracles import is_feasible, named
 
+from tuning.problem import Problem
 from tuning.requirements import (
     TUNER_MARGIN,
     BaselineMetrics,
@@ -28,7 +29,6 @@ from tuning.requirements import (
 )
 from tuning.search import SearchConfig, main
 from tuning.storage import open_storage, study_names
-from tuning.study import config
 
 NAN = math.nan
 
@@ -124,7 +124,7 @@ def test_valid_requirement_parses_to_si_and_round_trips(text, expected):
 )
 def test_invalid_requirement_names_the_flag(text, needle):
     with pytest.raises(RequirementError) as exc:
-        parse_requirement(text)
+        parse_requirement(text, "--require")  # the source the command line gives (the library's: requirements)
     msg = str(exc.value)
     assert msg.startswith("--require"), msg
     assert needle in msg, msg
@@ -147,13 +147,13 @@ def test_requirements_file(tmp_path):
     not_map.write_text("- rms<=0.2mrad\n")
     for p in (missing, extra, not_list, not_map):
         with pytest.raises(RequirementError, match="--requirements") as exc:
-            load_requirements(p)
+            load_requirements(p, "--requirements")
         assert str(p) in str(exc.value)
 
     bad_entry = tmp_path / "bad.yaml"
     bad_entry.write_text("require: [rms<=0.2mrad, rms<=1parsec]\n")
     with pytest.raises(RequirementError, match="--requirements") as exc:
-        load_requirements(bad_entry)
+        load_requirements(bad_entry, "--requirements")
     assert str(bad_entry) in str(exc.value) and "unit" in str(exc.value)
 
     with pytest.raises(RequirementError):
@@ -384,7 +384,7 @@ def test_total_runs_until_the_study_holds_n_trials(tmp_path, capsys):
 @pytest.mark.parametrize("scale", [0.5, 1.0, 2.0])
 def test_baseline_meets_its_own_default_requirements(scale):
     """'No worse than the baseline': the default gains meet the defaults, whatever the disturbance scale."""
-    obj = SearchConfig(scenarios=(2,), disturbance_scale=scale).objective()
+    obj = SearchConfig(Problem(scenarios=(2,), disturbance_scale=scale)).objective()
     ev = obj.evaluate(obj.default_gains)
     assert ev.constraints
     assert ev.feasible, {k: v for k, v in ev.constraints.items() if v > 0}
@@ -414,7 +414,7 @@ def test_disturbance_scale_is_recorded_and_a_mismatch_refused(tmp_path, cli_env,
 
 def test_study_from_before_requirements_is_refused(tmp_path, cli_env, capsys):
     url = journal(tmp_path)
-    cc = config(SearchConfig(scenarios=(2,)).objective(), False)
+    cc = Problem(scenarios=(2,)).config()
     assert "requirements" in cc
     storage = open_storage(url)
     old = optuna.create_study(study_name="old", storage=storage)

@@ -27,6 +27,7 @@ import tuning.job as tune_mod
 from controllers import PDGains
 from controllers.closed_loop import SimulationError
 from tuning.gains_io import load_gains
+from tuning.problem import Problem
 from tuning.search import SearchConfig, main, run_search
 from tuning.space import gains_to_params
 from tuning.storage import open_storage
@@ -149,8 +150,8 @@ ROLE = {"name": "test"}  # which command this process is: cmd0, cmd1 (set in eac
 
 
 def small_config(closed_loop, url, study, trials, export, **kw) -> SearchConfig:
-    cfg = SearchConfig(scenarios=(1,), controller="pd", trials=trials, storage=url, study=study, export=str(export),
-                       summary=False, progress=False, **kw)
+    cfg = SearchConfig(Problem(scenarios=(1,), controller="pd", **kw), trials=trials, storage=url, study=study,
+                       export=str(export), summary=False, progress=False)
     cfg.objective().baseline()  # builds the loops before the fork (shared_loop): the commands inherit them
     return cfg
 

@@ -14,7 +14,7 @@ from collections.abc import Callable
 from controllers import CONTROLLERS
 from controllers.closed_loop import START_POSES
 from model.disturbances import DISTURBANCE_KINDS
-from model.errors import InputError, RunError
+from model.errors import InputError, RunError, one_line_warning
 from model.scenarios import SCENARIOS
 from model.trajectories import TRAJECTORIES
 
@@ -104,14 +104,10 @@ class ArgumentParser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
-def _one_line(message, category, filename, lineno, file=None, line=None) -> None:
-    print(f"warning: {message}", file=sys.stderr if file is None else file)
-
-
 def run_cli(main: Callable[[list[str] | None], int], argv: list[str] | None = None) -> int:
     """Map exceptions to one-line messages: bad input -> 2, failed run -> 1; warnings print as one line."""
     with warnings.catch_warnings():
-        warnings.showwarning = _one_line
+        warnings.showwarning = one_line_warning
         return _run(main, argv)
 
 

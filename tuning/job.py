@@ -12,11 +12,12 @@ passes in (`GracefulStop`; the commands install its signal handlers).
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import logging
 import math
 import time
 import uuid
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -29,17 +30,17 @@ from optuna.trial import TrialState
 from controllers import Gains, get_controller
 from controllers.closed_loop import SimulationError
 from model import DeltaParams
-from model.errors import InputError
+from model.errors import InputError, RunError
 
 from .objective import Objective
-from .problem import Problem, ProblemError, flag_of
+from .problem import Problem
 from .refine import check_refine, refine_search
-from .requirements import Requirement
 from .space import SPACES, gains_to_params, params_to_gains
 from .storage import DEFAULT_STORAGE, check_storage, open_storage, storage_path, study_names
 from .study import (
     CONSTRAINT_AWARE,
     MULTI_OBJECTIVE,
+    SAMPLERS,
     GracefulStop,
     best_trial,
     export,
@@ -67,92 +68,111 @@ class RunDefaults:
 RUN = RunDefaults()
 
 
+def _run(flag: str | None, **kwargs) -> dict:
+    """A SearchConfig field's metadata: its command-line flag (None: none) and argparse's keywords (the field's
+    default is the flag's default unless `default` is given)."""
+    return {"flag": flag, "kwargs": kwargs}
+
+
 @dataclass
 class SearchConfig:
-    """One tuning job: what `python -m tuning.search` parses its flags into. Units in the comments."""
+    """One tuning job: the Problem and how to run it (what `python -m tuning.search` parses its flags into).
 
-    scenarios: tuple[int, ...]
-    controller: str = "bsmc"
-    trials: int = RUN.trials  # new trials this job runs (0: export the current best only)
-    total: int | None = None  # instead of trials: run until the study holds this many trials
-    timeout: float | None = None  # s
-    sampler: str | None = None  # tpe (nsga2 with multi_objective)
-    cost: str = "ise"
-    effort_weight: float = 0.0
-    max_torque: float | None = None  # N m, replaces the peak requirement
-    requirements: tuple[Requirement, ...] = ()
-    multi_objective: bool = False
-    storage: str | None = DEFAULT_STORAGE  # None: in memory (tune's default)
-    study: str | None = None  # default derived from the objective
-    export: str | None = None  # default runs/<study>.yaml
-    summary: bool = True  # replay baseline and best for the verdict table
-    robust: int = 0
-    robust_cvar: float | None = None
-    workers: int = RUN.workers
-    heartbeat: float = RUN.heartbeat  # s
-    grace: float = RUN.grace  # s
-    formulation: str = "ode"
-    trajectory: str = "figure8"
-    start: str = "home"
-    disturbance: str = "scenario"
-    seed: int | None = None
-    disturbance_scale: float = 1.0
-    drive: dict = field(default_factory=dict)
-    progress: bool = True  # a progress bar on stderr
-    refine: int = 0  # --refine: IPOPT from the best N feasible trials after the search (0: off; tuning/refine.py)
-    refine_time: float | None = None  # s, the refinement's budget (None: as long as the search's trials took)
-    duration: float = 10.0  # s, the horizon of every run
-    # the problem's own seeds (None: `seed`, else 0); `seed` itself is the sampler's
-    disturbance_seed: int | None = None
-    robust_seed: int | None = None
-    given: Problem | None = None  # the Problem itself (a command parsed it): wins over the fields above
+    The fields are the run options' one table: each carries its flag and help (`run_options`), and `tune` takes
+    its defaults from `RUN`. Units in the help texts."""
+
+    problem: Problem
+    trials: int = field(default=RUN.trials, metadata=_run(
+        "--trials", type=int, metavar="N", group="count",
+        help="new trials this command runs, in total (0: export only; --refine adds its own trials)"))
+    total: int | None = field(default=None, metadata=_run(
+        "--total", type=int, metavar="N", group="count",
+        help="run until the study holds N trials in total (finishes an interrupted job)"))
+    timeout: float | None = field(default=None, metadata=_run(
+        "--timeout", type=float, metavar="S",
+        help="stop after this many seconds (default: no limit): the search's trials, and a --refine after them "
+             "(the search then gets what --refine-time leaves, by default half)"))
+    sampler: str | None = field(default=RUN.sampler, metadata=_run(
+        "--sampler", choices=SAMPLERS, help="Optuna sampler (default tpe; nsga2 with --multi-objective)"))
+    seed: int | None = field(default=None, metadata=_run(
+        "--seed", type=int,
+        help="seed of the sampler, and of the random disturbance and the robust draws unless --disturbance-seed or "
+             "--robust-seed says otherwise (default: none, and 0 for those two)"))
+    storage: str | None = field(default=DEFAULT_STORAGE, metadata=_run(  # None: in memory (tune's default)
+        "--storage", metavar="URL",
+        help="Optuna storage: journal:PATH (a journal file, safe for several processes on one host), "
+             "sqlite:///PATH or postgresql://... (several hosts)"))
+    study: str | None = field(default=None, metadata=_run(
+        "--study", metavar="NAME", help="study name (default derived, e.g. bsmc-s2-ise)"))
+    export: str | None = field(default=None, metadata=_run(
+        "--export", metavar="PATH.yaml",
+        help="gains YAML to write (default runs/<study>.yaml; <name>.infeasible.yaml when no trial meets the "
+             "requirements)"))
+    summary: bool = field(default=True, metadata=_run(
+        "--no-summary", action="store_false", help="skip the baseline-against-best replay table"))
+    workers: int = field(default=RUN.workers, metadata=_run(
+        "--workers", type=int, metavar="N", help="worker processes on this machine (each its own integrator)"))
+    heartbeat: float = field(default=RUN.heartbeat, metadata=_run(
+        "--heartbeat", type=float, metavar="S", help="seconds between worker heartbeats"))
+    grace: float = field(default=RUN.grace, metadata=_run(
+        "--grace", type=float, metavar="S",
+        help="seconds without a heartbeat before a RUNNING trial counts as dead and is marked FAIL"))
+    refine: int = field(default=RUN.refine, metadata=_run(
+        "--refine", nargs="?", const=1, type=int, metavar="N",
+        help="after the search, refine the best N feasible trials with IPOPT on smooth forms of the cost and "
+             "requirements, each refined point a trial of the study (N = 1 without a number; 0: off; scenarios 1 "
+             "and 2 only; docs/refine.md)"))
+    refine_time: float | None = field(default=None, metadata=_run(
+        "--refine-time", type=float, metavar="S",
+        help="wall-time budget of --refine in seconds, building its model included (default: as long as the "
+             "search's trials took in this run; with --trials 0, the study's trials' durations; never past "
+             "--timeout; below 10 s nothing is refined)"))
+    progress: bool = field(default=True, metadata=_run(None))  # a progress bar on stderr
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.problem, Problem):
+            raise InputError(f"problem: expected a tuning.Problem, got {type(self.problem).__name__}",
+                             names=("problem",))
 
     def validate(self) -> None:
-        """Everything that can be checked before anything is created; ValueError names the flag."""
-        if self.trials < 0:
-            raise InputError(f"--trials: expected 0 or more, got {self.trials}")
-        if self.total is not None and self.total < 0:
-            raise InputError(f"--total: expected 0 or more, got {self.total}")
-        if self.workers < 1:
-            raise InputError(f"--workers: expected at least 1, got {self.workers}")
+        """Everything that can be checked before anything is created; the InputError names the field."""
+        for name, ok, what in (("trials", self.trials >= 0, "0 or more"),
+                               ("total", self.total is None or self.total >= 0, "0 or more"),
+                               ("workers", self.workers >= 1, "at least 1")):
+            if not ok:
+                raise InputError(f"{name}: expected {what}, got {getattr(self, name)}", names=(name,))
         if not (self.heartbeat > 0 and self.grace > self.heartbeat):
-            raise InputError(f"--heartbeat/--grace: expected 0 < heartbeat < grace, got {self.heartbeat}, "
-                             f"{self.grace}")
+            raise InputError(f"heartbeat/grace: expected 0 < heartbeat < grace, got {self.heartbeat}, "
+                             f"{self.grace}", names=("heartbeat", "grace"))
         if self.timeout is not None and not self.timeout > 0:
-            raise InputError(f"--timeout: expected a positive number of seconds, got {self.timeout}")
-        check_sampler(self.sampler_name, self.multi_objective)
-        if self.multi_objective and len(set(self.scenarios)) < 2:
-            raise InputError("--multi-objective: needs two or more scenarios, one objective each")
-        check_refine(self.refine, self.scenarios, self.multi_objective, self.robust, self.drive,  # --refine
-                     self.refine_time, self.timeout)
+            raise InputError(f"timeout: expected a positive number of seconds, got {self.timeout}",
+                             names=("timeout",))
+        p = self.problem
+        check_sampler(self.sampler_name, p.multi_objective)
+        check_refine(self.refine, p.scenarios, p.multi_objective, p.robust, p.drive, self.refine_time, self.timeout)
         if self.storage is not None:
             check_storage(self.storage)
-        self.problem()  # every field of what a trial scores
 
     @property
     def sampler_name(self) -> str:
-        return sampler_name(self.sampler, self.multi_objective)
+        return sampler_name(self.sampler, self.problem.multi_objective)
 
-    def problem(self) -> Problem:
-        """What a trial scores (tuning/problem.py): the one place the config, the name and the export come from."""
-        if self.given is not None:
-            return self.given
-        seed = self.seed or 0
-        try:
-            return Problem(
-                controller=self.controller, scenarios=tuple(self.scenarios), cost=self.cost,
-                effort_weight=self.effort_weight, multi_objective=self.multi_objective,
-                requirements=tuple(self.requirements), max_torque=self.max_torque, trajectory=self.trajectory,
-                start=self.start, duration=self.duration, disturbance=self.disturbance,
-                disturbance_scale=self.disturbance_scale,
-                disturbance_seed=seed if self.disturbance_seed is None else self.disturbance_seed,
-                formulation=self.formulation, drive=dict(self.drive), robust=self.robust,
-                robust_cvar=self.robust_cvar, robust_seed=seed if self.robust_seed is None else self.robust_seed)
-        except ProblemError as exc:  # this config speaks the command line
-            raise InputError(f"{flag_of(Problem, exc.field)}: {exc.detail}") from None
+    @property
+    def controller(self) -> str:
+        return self.problem.controller
 
     def objective(self) -> Objective:
-        return self.problem().objective()
+        return self.problem.objective()
+
+
+def run_options() -> list[dataclasses.Field]:
+    """The SearchConfig fields a command takes as flags, in their order (metadata: flag, argparse keywords)."""
+    return [f for f in dataclasses.fields(SearchConfig) if f.metadata.get("flag")]
+
+
+def run_flags() -> dict[str, str]:
+    """SearchConfig field -> its flag."""
+    return {f.name: f.metadata["flag"] for f in run_options()}
 
 
 def sampler_name(sampler: str | None, multi_objective: bool) -> str:
@@ -161,8 +181,8 @@ def sampler_name(sampler: str | None, multi_objective: bool) -> str:
 
 def check_sampler(name: str, multi_objective: bool) -> None:
     if multi_objective and name not in MULTI_OBJECTIVE:
-        raise InputError(f"--multi-objective: sampler {name!r} is single-objective only "
-                         f"(use one of {', '.join(MULTI_OBJECTIVE)})")
+        raise InputError(f"multi_objective: sampler {name!r} is single-objective only "
+                         f"(use one of {', '.join(MULTI_OBJECTIVE)})", names=("multi_objective",))
 
 
 def replay_violates(rows: list[dict] | None) -> bool:
@@ -200,12 +220,12 @@ def _open_or_create(cfg: SearchConfig, storage, name: str) -> tuple[optuna.Study
     with its config has its baseline, and one without a config holding at most one WAITING trial may be
     being created this instant, so it gets --grace s to record its config before the check (a study from
     elsewhere, which has none, is then taken unchecked, as it always was)."""
-    cc = cfg.problem().config()
+    cc = cfg.problem.config()
     baseline = gains_to_params(cfg.controller, get_controller(cfg.controller).default_gains())
     try:
         study = optuna.load_study(study_name=name, storage=storage)
     except KeyError:
-        directions = [StudyDirection.MINIMIZE] * (len(cfg.problem().scenarios) if cfg.multi_objective else 1)
+        directions = [StudyDirection.MINIMIZE] * (len(cfg.problem.scenarios) if cfg.problem.multi_objective else 1)
         try:
             _create_study(storage, directions, name)
         except DuplicatedStudyError:  # another command created it after our load_study
@@ -225,7 +245,8 @@ def _open_or_create(cfg: SearchConfig, storage, name: str) -> tuple[optuna.Study
         pause = min(2 * pause, 0.2)
     if old is not None and old != cc:
         diff = ", ".join(f"{k}: {old.get(k)!r} -> {v!r}" for k, v in cc.items() if old.get(k) != v)
-        raise InputError(f"--study: {name!r} was created for another objective ({diff}); choose another --study")
+        raise InputError(f"study: {name!r} was created for another objective ({diff}); choose another study",
+                         names=("study",))
     n_existing = len(study.get_trials(deepcopy=False))
     study.set_user_attr("sampler", cfg.sampler_name)
     if n_existing == 0:  # a study made elsewhere, or whose creator died before its baseline
@@ -234,18 +255,18 @@ def _open_or_create(cfg: SearchConfig, storage, name: str) -> tuple[optuna.Study
 
 
 def search_time_limit(cfg: SearchConfig) -> float | None:
-    """The search's trials' share of --timeout in s: all of it, or with --refine what --refine-time leaves (by
-    default half), so that the command ends by --timeout."""
+    """The search's trials' share of the timeout in s: all of it, or with refine what refine_time leaves (by
+    default half), so that the job ends by its timeout."""
     if not cfg.timeout or not cfg.refine:
         return cfg.timeout
     return cfg.timeout - cfg.refine_time if cfg.refine_time is not None else cfg.timeout / 2
 
 
 def refine_budget(cfg: SearchConfig, study: optuna.Study, search_wall: float | None) -> tuple[float, str]:
-    """--refine's wall time in s, and the flag that set it: --refine-time, else as long as the search's trials
-    took in this run (with --trials 0, the summed durations of the study's own trials: evaluation time, which
-    with several workers exceeds their wall time), and never past --timeout."""
-    limit = "--refine-time"
+    """The refinement's wall time in s, and the field that set it: refine_time, else as long as the search's
+    trials took in this run (with no new trials, the summed durations of the study's own trials: evaluation time,
+    which with several workers exceeds their wall time), and never past timeout."""
+    limit = "refine_time"
     if cfg.refine_time is not None:
         budget = cfg.refine_time
     elif search_wall is not None:
@@ -255,7 +276,7 @@ def refine_budget(cfg: SearchConfig, study: optuna.Study, search_wall: float | N
                      if t.user_attrs.get("source") != "refine")
     left = cfg.timeout - (search_wall or 0.0) if cfg.timeout else math.inf
     if left < budget:
-        budget, limit = left, "--timeout"
+        budget, limit = left, "timeout"
     return max(budget, 0.0), limit
 
 
@@ -366,10 +387,11 @@ class TuningResult:
 
 
 def execute(cfg: SearchConfig, stop: GracefulStop, log: Callable[[str], None], callbacks: Iterable[Callable] = (),
-            storage=None) -> TuningResult:
+            storage=None, terms: Mapping[str, str] | None = None) -> TuningResult:
     """The job itself (`tune` and `tuning.search` both run it): create or continue the study, run the trials,
-    refine, choose the best and replay it. Writes nothing but the storage; `stop` is only read."""
-    problem = cfg.problem()
+    refine, choose the best and replay it. Writes nothing but the storage; `stop` is only read. terms: how the
+    log lines name a SearchConfig field (a command: its flags; default the field's name)."""
+    problem = cfg.problem
     obj = problem.objective()
     name = cfg.study or problem.study_name()
     if storage is None:
@@ -377,11 +399,11 @@ def execute(cfg: SearchConfig, stop: GracefulStop, log: Callable[[str], None], c
             path = storage_path(cfg.storage)
             if (path is not None and not path.exists()) or name not in study_names(open_storage(cfg.storage,
                                                                                                    create=False)):
-                raise InputError(f"--trials 0: no study {name!r} in {cfg.storage} to export from")
+                raise InputError(f"trials 0: no study {name!r} in {cfg.storage} to export from", names=("trials",))
         storage = open_storage(cfg.storage)
     study, n_existing = _open_or_create(cfg, storage, name)
     n_run = cfg.trials if cfg.total is None else max(0, cfg.total - n_existing)
-    spec = RunSpec(cfg.storage, name, obj, cfg.sampler_name, cfg.seed, n_existing, cfg.multi_objective,
+    spec = RunSpec(cfg.storage, name, obj, cfg.sampler_name, cfg.seed, n_existing, cfg.problem.multi_objective,
                    run_id=uuid.uuid4().hex[:12], heartbeat=cfg.heartbeat, grace=cfg.grace,
                    n_params=3 * len(SPACES[cfg.controller]))
     study, storage = open_study(spec, storage=storage)  # with the worker-0 sampler
@@ -447,11 +469,11 @@ def execute(cfg: SearchConfig, stop: GracefulStop, log: Callable[[str], None], c
     if cfg.refine and not interrupted and not stop.aborted:
         budget, limit = refine_budget(cfg, study, wall if n_run else None)
         t_refine = time.perf_counter()
-        refine_search(study, storage, spec, stop, cfg.refine, log, budget, limit)
+        refine_search(study, storage, spec, stop, cfg.refine, log, budget, (terms or {}).get(limit, limit))
         refine_wall = time.perf_counter() - t_refine
         interrupted = interrupted or stop.requested
 
-    best = best_trial(study, cfg.multi_objective)
+    best = best_trial(study, cfg.problem.multi_objective)
     if shared:
         record_best(study, best)
     closest = None if best is not None else least_violating(study)
@@ -471,6 +493,9 @@ def execute(cfg: SearchConfig, stop: GracefulStop, log: Callable[[str], None], c
         closest = best  # feasible in the tuner, not in the replay: the closest there is
     return TuningResult(problem, study, best, closest, rows, interrupted, stop.aborted, wall, n_run, refine_wall,
                         budget, cfg.storage if shared else "in memory", obj)
+
+
+TUNE_TERMS = {"trials": "n_trials", "study": "study_name", "summary": "verdict"}  # SearchConfig -> tune's names
 
 
 def tune(
@@ -538,26 +563,21 @@ def tune(
     InputError
         A bad argument (the message names it), or a storage that cannot be used.
     """
-    for name, v, ok, what in (("n_trials", n_trials, n_trials >= 0, "0 or more"),
-                              ("workers", workers, workers >= 1, "at least 1"),
-                              ("timeout", timeout, timeout is None or timeout > 0, "a positive number of seconds"),
-                              ("heartbeat", heartbeat, 0 < heartbeat < grace, "0 < heartbeat < grace")):
-        if not ok:
-            raise InputError(f"{name}: expected {what}, got {v!r}")
+    if not isinstance(problem, Problem):
+        raise InputError(f"problem: expected a tuning.Problem, got {type(problem).__name__}", names=("problem",))
     if workers > 1 and storage is None:
         raise InputError("workers: several worker processes need a storage they can all open (storage=...); "
-                         "an in-memory study lives in this process only")
-    if not isinstance(problem, Problem):
-        raise InputError(f"problem: expected a tuning.Problem, got {type(problem).__name__}")
-    cfg = SearchConfig(
-        scenarios=problem.scenarios, controller=problem.controller, multi_objective=problem.multi_objective,
-        robust=problem.robust, drive=dict(problem.drive), trials=n_trials, total=total, timeout=timeout,
-        sampler=sampler, storage=storage, study=study_name, summary=verdict, workers=workers, heartbeat=heartbeat,
-        grace=grace, seed=seed, progress=progress, refine=refine, refine_time=refine_time, given=problem)
-    cfg.validate()
-    mem = None
-    if storage is None:
-        from optuna.storages import InMemoryStorage
+                         "an in-memory study lives in this process only", names=("workers",))
+    cfg = SearchConfig(problem, trials=n_trials, total=total, timeout=timeout, sampler=sampler, storage=storage,
+                       study=study_name, summary=verdict, workers=workers, heartbeat=heartbeat, grace=grace,
+                       seed=seed, progress=progress, refine=refine, refine_time=refine_time)
+    try:
+        cfg.validate()
+        mem = None
+        if storage is None:
+            from optuna.storages import InMemoryStorage
 
-        mem = InMemoryStorage()
-    return execute(cfg, stop or GracefulStop(), lambda _: None, callbacks, storage=mem)
+            mem = InMemoryStorage()
+        return execute(cfg, stop or GracefulStop(), lambda _: None, callbacks, storage=mem)
+    except (InputError, RunError) as exc:  # said in this function's own argument names
+        raise exc.said_in(TUNE_TERMS) from None

@@ -96,25 +96,28 @@ class Objective:
     def __post_init__(self) -> None:
         get_controller(self.controller)
         if not self.scenarios:
-            raise InputError("--scenario: give at least one scenario")
+            raise InputError("scenarios: give at least one scenario", names=("scenarios",))
         if not (math.isfinite(self.disturbance_scale) and self.disturbance_scale >= 0):
-            raise InputError(f"--disturbance-scale: expected a finite number >= 0, got {self.disturbance_scale!r}")
+            raise InputError(f"disturbance_scale: expected a finite number >= 0, got {self.disturbance_scale!r}",
+                             names=("disturbance_scale",))
         for s in self.scenarios:  # validates the drive overrides, and the formulation against the sampling
             self.scenario(s).settings.replace(formulation=self.formulation, trajectory=self.trajectory)
         if self.cost not in COSTS:
-            raise InputError(f"--cost: expected one of {', '.join(COSTS)}, got {self.cost!r}")
+            raise InputError(f"cost: expected one of {', '.join(COSTS)}, got {self.cost!r}", names=("cost",))
         if not (math.isfinite(self.effort_weight) and self.effort_weight >= 0):
-            raise InputError(f"--effort-weight: expected a number >= 0, got {self.effort_weight!r}")
+            raise InputError(f"effort_weight: expected a number >= 0, got {self.effort_weight!r}",
+                             names=("effort_weight",))
         if self.robust < 0:
-            raise InputError(f"--robust: expected K >= 1 draws, got {self.robust}")
+            raise InputError(f"robust: expected K >= 1 draws, got {self.robust}", names=("robust",))
         if self.robust_cvar is not None and not (0.0 < self.robust_cvar < 1.0 and self.robust):
-            raise InputError(
-                f"--robust-cvar: expected alpha in (0, 1) together with --robust K, got {self.robust_cvar}"
-            )
+            raise InputError(f"robust_cvar: expected alpha in (0, 1) together with robust K, got {self.robust_cvar}",
+                             names=("robust_cvar", "robust"))
         if self.formulation not in FORMULATIONS:
-            raise InputError(f"--formulation: expected one of {', '.join(FORMULATIONS)}, got {self.formulation!r}")
+            raise InputError(f"formulation: expected one of {', '.join(FORMULATIONS)}, got {self.formulation!r}",
+                             names=("formulation",))
         if self.max_torque is not None and not (math.isfinite(self.max_torque) and self.max_torque > 0):
-            raise InputError(f"--max-torque: expected a positive torque in N m, got {self.max_torque!r}")
+            raise InputError(f"max_torque: expected a positive torque in N m, got {self.max_torque!r}",
+                             names=("max_torque",))
         self.requirements = tuple(self.requirements)
         check_scenarios(list(self.requirements), self.scenarios)
 

@@ -27,7 +27,7 @@ def check_output_file(path: str | os.PathLike[str] | None, flag: str) -> None:
     path = Path(path)
     if path.exists():
         if path.is_dir() or not os.access(path, os.W_OK):
-            raise OutputPathError(f"{flag}: {path} is not a writable file")
+            raise OutputPathError(f"{flag}: {path} is not a writable file", names=(flag,))
         if not os.access(path.parent if str(path.parent) else Path("."), os.W_OK | os.X_OK):
             raise OutputPathError(f"{flag}: cannot replace {path} (its folder is not writable)")
         return
@@ -43,7 +43,7 @@ def check_output_dir(path: str | os.PathLike[str] | None, flag: str) -> None:
     path = Path(path)
     if path.exists():
         if not path.is_dir() or not os.access(path, os.W_OK | os.X_OK):
-            raise OutputPathError(f"{flag}: {path} is not a writable folder")
+            raise OutputPathError(f"{flag}: {path} is not a writable folder", names=(flag,))
         return
     probe = _nearest_existing(path)
     if not probe.is_dir() or not os.access(probe, os.W_OK | os.X_OK):

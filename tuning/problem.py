@@ -25,7 +25,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from controllers import CONTROLLERS
+from controllers import CONTROLLERS, Controller
 from controllers.closed_loop import START_POSES
 from model.dae import FORMULATIONS
 from model.disturbances import DISTURBANCE_KINDS
@@ -41,7 +41,7 @@ class ProblemError(InputError):
     """A Problem field with a bad value; `field` names it (the CLI maps it to its flag)."""
 
     def __init__(self, field_name: str, detail: str) -> None:
-        super().__init__(f"{field_name}: {detail}")
+        super().__init__(f"{field_name}: {detail}", names=(field_name,))
         self.field, self.detail = field_name, detail
 
 
@@ -76,8 +76,9 @@ def option(*flags: str, config: Callable[[Any, Any], Any] | None = None, config_
 def _add_scenarios(g, dest: str, default) -> None:
     from .cli import parse_scenario
 
-    g.add_argument("--scenario", dest=dest, type=parse_scenario, nargs="+", required=True, metavar="N",
-                   help="one or more of 1 (nominal), 2 (disturbed), 3 (drive limits), 4 (robust)")
+    kw = {"required": True} if default is None else {"default": list(default)}
+    g.add_argument("--scenario", dest=dest, type=parse_scenario, nargs="+", metavar="N",
+                   help="one or more of 1 (nominal), 2 (disturbed), 3 (drive limits), 4 (robust)", **kw)
 
 
 def _add_requirements(g, dest: str, default) -> None:
@@ -91,8 +92,8 @@ def _add_requirements(g, dest: str, default) -> None:
 def _read_requirements(a: argparse.Namespace, dest: str) -> tuple[Requirement, ...]:
     from .requirements import load_requirements
 
-    reqs = [r for f in getattr(a, f"{dest}_files") for r in load_requirements(f)]
-    return tuple(reqs + [parse_requirement(t) for t in getattr(a, f"{dest}_text")])
+    reqs = [r for f in getattr(a, f"{dest}_files") for r in load_requirements(f, "--requirements")]
+    return tuple(reqs + [parse_requirement(t, "--require") for t in getattr(a, f"{dest}_text")])
 
 
 def _add_drive(g, dest: str, default) -> None:
@@ -130,7 +131,7 @@ class Problem:
     'bsmc-s2-ise'
     """
 
-    controller: str = field(default="bsmc", metadata=option(
+    controller: str = field(default="bsmc", metadata=option(  # a name (a registered Controller subclass: its name)
         "--controller", choices=list(CONTROLLERS), help="controller to tune"))
     scenarios: tuple[int, ...] = field(default=(2,), metadata=option("--scenario", add=_add_scenarios))
     cost: str = field(default="ise", metadata=option("--cost", choices=COSTS, help="tracking cost on e1"))
@@ -178,6 +179,12 @@ class Problem:
 
     def __post_init__(self) -> None:
         set_ = lambda name, v: object.__setattr__(self, name, v)  # noqa: E731 (frozen: normalise once)
+        if isinstance(self.controller, type) and issubclass(self.controller, Controller):
+            if CONTROLLERS.get(self.controller.name) is not self.controller:
+                # the study stores the law by name: worker processes, a resumed study and the YAML look it up
+                raise ProblemError("controller", f"{self.controller.__qualname__} is not registered; a tuned law is "
+                                                 "stored by name: declare it with register=True")
+            set_("controller", self.controller.name)
         if self.controller not in CONTROLLERS:
             raise ProblemError("controller", f"unknown {self.controller!r}, expected one of {', '.join(CONTROLLERS)}")
         try:
@@ -360,25 +367,58 @@ def _effective_disturbance(obj: Objective) -> str | dict[int, str]:
 
 
 # ---------------------------------------------------------------------- the command line
+@dataclass(frozen=True)
+class Takes:
+    """How a command that tunes takes the Problem's fields.
+
+    fixed: field -> why the command sets it itself (it is then not a flag); defaults: field -> the command's own
+    default where it differs from the field's (None for `scenarios`: the flag is required)."""
+
+    fixed: Mapping[str, str] = field(default_factory=dict)
+    defaults: Mapping[str, Any] = field(default_factory=dict)
+
+
+#: The one place that says which Problem fields each command that tunes does not take as a flag, and why.
+COMMANDS: dict[str, Takes] = {
+    "tuning.search": Takes(defaults={"scenarios": None}),
+    "studies.fair": Takes(fixed={
+        "controller": "every controller of --controllers is tuned, one search each",
+        "scenarios": "its own --scenarios (default 1 2), the scenarios every controller is compared on",
+        "max_torque": "its own --max-torque (default 30 N m), one limit for every controller",
+        "requirements": "conv and rms off for every controller, plus each --require",
+        "disturbance_seed": "each search's seed (--seeds)",
+        "robust_seed": "each search's seed (--seeds)",
+    }),
+    "studies.seeds": Takes(fixed={
+        "disturbance_seed": "each run's seed (--seeds), as tuning.search --seed sets it",
+        "robust_seed": "each run's seed (--seeds), as tuning.search --seed sets it",
+    }, defaults={"scenarios": None}),
+    "studies.bench": Takes(),  # the tuning and workers sections run this problem (default bsmc, scenario 2)
+}
+
+
 def add_problem_options(ap: argparse.ArgumentParser, cls: type[Problem] = Problem,
-                        fixed: tuple[str, ...] = ()) -> None:
-    """Register the options of every field of `cls` but those in `fixed` (a command that sets them itself),
-    each group once, with the field's default."""
+                        fixed: tuple[str, ...] = (), command: str | None = None) -> None:
+    """Register the options of every field of `cls` but those in `fixed` or that `command` (a key of COMMANDS)
+    sets itself, each group once, with the field's default (or the command's)."""
+    takes = COMMANDS[command] if command is not None else Takes()
+    skip = set(fixed) | set(takes.fixed)
     groups: dict[str, Any] = {}
     for f in dataclasses.fields(cls):
-        if f.name in fixed:
+        if f.name in skip:
             continue
         cli: Cli = f.metadata["cli"]
         if cli.group is None:
             g = ap
         elif (g := groups.get(cli.group)) is None:
             g = groups[cli.group] = ap.add_argument_group(cli.group)
+        default = takes.defaults.get(f.name, _default(f))
         if cli.add is not None:
-            cli.add(g, f.name, _default(f))
+            cli.add(g, f.name, default)
         else:
             kw = dict(cli.kwargs)
             if kw.get("action") != "store_true":
-                kw.setdefault("default", _default(f))
+                kw.setdefault("default", default)
             g.add_argument(cli.flags[0], dest=f.name, **kw)
 
 

@@ -87,30 +87,36 @@ class OutOfTime(RuntimeError):
 
 def check_refine(n: int, scenarios, multi_objective: bool, robust: int, drive: dict | None = None,
                  budget: float | None = None, timeout: float | None = None) -> None:
-    """Everything --refine needs, checked before anything is created; InputError names the flag."""
+    """Everything the refinement needs, checked before anything is created; the InputError names the field
+    (refine: n, refine_time: budget, timeout, multi_objective, robust, sample_rate)."""
+    def bad(text: str, *names: str) -> InputError:
+        return InputError(text, names=names)
+
     if n < 0:
-        raise InputError(f"--refine: expected N >= 0 starting trials (0: off), got {n}")
+        raise bad(f"refine: expected N >= 0 starting trials (0: off), got {n}", "refine")
     if budget is not None and not (math.isfinite(budget) and budget > 0):
-        raise InputError(f"--refine-time: expected a positive number of seconds, got {budget!r}")
+        raise bad(f"refine_time: expected a positive number of seconds, got {budget!r}", "refine_time")
     if not n:
         if budget is not None:
-            raise InputError("--refine-time: only with --refine")
+            raise bad("refine_time: only with refine", "refine_time", "refine")
         return
     if timeout and budget is not None and budget >= timeout:
-        raise InputError(f"--refine-time: expected less than --timeout ({timeout:g} s), got {budget:g}")
+        raise bad(f"refine_time: expected less than timeout ({timeout:g} s), got {budget:g}", "refine_time",
+                  "timeout")
     if multi_objective:
-        raise InputError("--refine: not with --multi-objective (the refinement minimises one value)")
+        raise bad("refine: not with multi_objective (the refinement minimises one value)", "refine",
+                  "multi_objective")
     if robust:
-        raise InputError("--refine: not with --robust (the draws' worst case has no gradient)")
-    bad = [s for s in dict.fromkeys(scenarios) if s not in SMOOTH_SCENARIOS]
-    if bad:
+        raise bad("refine: not with robust (the draws' worst case has no gradient)", "refine", "robust")
+    unsmooth = [s for s in dict.fromkeys(scenarios) if s not in SMOOTH_SCENARIOS]
+    if unsmooth:
         why = {3: "sampled with a delay and saturated", 4: "sampled, saturated, quantised and noisy"}.get(
-            bad[0], "not a smooth scenario")
-        raise InputError(f"--refine: scenario {bad[0]} is {why}: no useful gradient; use 1 or 2")
+            unsmooth[0], "not a smooth scenario")
+        raise bad(f"refine: scenario {unsmooth[0]} is {why}: no useful gradient; use 1 or 2", "refine")
     for s in scenarios:
         sc = get_scenario(s, **(drive or {}))
         if sc.settings.sampled:
-            raise InputError(f"--refine: scenario {s} is sampled here (--sample-rate): no gradient")
+            raise bad(f"refine: scenario {s} is sampled here (sample_rate): no gradient", "refine", "sample_rate")
 
 
 def _requested(stop) -> bool:
@@ -500,7 +506,7 @@ def _why(t: optuna.trial.FrozenTrial | None, start: optuna.trial.FrozenTrial) ->
 def refine_from(problem: SmoothProblem, start: optuna.trial.FrozenTrial, run_trial: RunTrial,
                 log: Callable[[str], None] = print, stop=None, note: str = "",
                 stands: str = "the search's best stands", until: float = math.inf,
-                limit: str = "--refine-time") -> Outcome:
+                limit: str = "refine_time") -> Outcome:
     """Refine one trial: IPOPT on the smooth problem, then the trial's own evaluation of its point (and of the
     further candidates when that one fails: the best smooth-feasible point visited, BACKTRACK fractions).
     until: time.perf_counter() by which this start is to be done; IPOPT stops early enough for the trials of
@@ -574,7 +580,7 @@ def refine_from(problem: SmoothProblem, start: optuna.trial.FrozenTrial, run_tri
 def refine(obj: Objective, study: optuna.Study, n: int, run_trial: RunTrial, log: Callable[[str], None] = print,
            stop=None, starts: list[optuna.trial.FrozenTrial] | None = None,
            problem: SmoothProblem | None = None, budget: float | None = None,
-           limit: str = "--refine-time") -> list[Outcome]:
+           limit: str = "refine_time") -> list[Outcome]:
     """Refine the best n feasible trials of the study (or `starts`); run_trial(params, user_attrs) enqueues the
     params and runs the search's own objective on them, returning the finished trial.
     budget: the refinement's wall time in s, building the smooth model included (None: no limit but MAX_WALL
@@ -630,7 +636,7 @@ def trial_runner(study: optuna.Study, storage, spec, stop, on_done: Callable[[],
 
 
 def refine_search(study: optuna.Study, storage, spec, stop, n: int, log: Callable[[str], None] = print,
-                  budget: float | None = None, limit: str = "--refine-time") -> list[Outcome]:
+                  budget: float | None = None, limit: str = "refine_time") -> list[Outcome]:
     """What `tuning.search --refine N` runs after the search loop and before the export, within `budget` s. A
     failure of the refinement itself (building the smooth model, IPOPT) is reported and leaves the search's
     result to export."""

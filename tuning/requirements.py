@@ -83,7 +83,8 @@ class Requirement:
         return self.scenario in (None, scenario) and self.joint in (None, joint)
 
 
-def parse_requirement(text: str, source: str = "--require") -> Requirement:
+def parse_requirement(text: str, source: str = "requirements") -> Requirement:
+    """One requirement from its text (`EXAMPLE`); a RequirementError names `source` (a field, a flag or a file)."""
     m = _SYNTAX.match(str(text))
     if not m:
         raise RequirementError(f"{source}: cannot read {text!r}: expected METRIC<=VALUE[UNIT] with metric one of "
@@ -114,13 +115,14 @@ def parse_requirement(text: str, source: str = "--require") -> Requirement:
     return Requirement(metric, value, joint, scenario)
 
 
-def load_requirements(path: str | Path) -> list[Requirement]:
-    """A YAML file `require: [rms<=0.2mrad, conv<=0.3, ...]` (the same text as --require)."""
+def load_requirements(path: str | Path, source: str = "requirements") -> list[Requirement]:
+    """A YAML file `require: [rms<=0.2mrad, conv<=0.3, ...]` (the text of one requirement each); errors name
+    `source` and the file."""
     doc = read_yaml(Path(path), RequirementError)
     if not isinstance(doc, dict) or set(doc) != {"require"} or not isinstance(doc["require"], list):
-        raise RequirementError(f"--requirements: {path}: expected a mapping with one key 'require' holding a list "
+        raise RequirementError(f"{source}: {path}: expected a mapping with one key 'require' holding a list "
                                f"of requirements ({EXAMPLE})")
-    return [parse_requirement(r, f"--requirements: {path}") for r in doc["require"]]
+    return [parse_requirement(r, f"{source}: {path}") for r in doc["require"]]
 
 
 def check_scenarios(reqs: list[Requirement], scenarios) -> None:

@@ -17,17 +17,20 @@ same job with the export, for the other commands that tune (`studies.fair`, `see
 
 from __future__ import annotations
 
+import contextlib
 import signal
 import sys
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
 import optuna
 import pandas as pd
 
-from .cli import ArgumentParser, run_cli
+from model.errors import InputError, RunError
+
+from .cli import DRIVE_OPTIONS, ArgumentParser, run_cli
 from .job import (  # noqa: F401 (re-exported: the names the other commands and scripts use)
     RUN,
     SearchConfig,
@@ -36,16 +39,18 @@ from .job import (  # noqa: F401 (re-exported: the names the other commands and 
     execute,
     refine_budget,
     replay_violates,
+    run_flags,
+    run_options,
     sampler_name,
     search_time_limit,
     tuner_rows,
 )
 from .objective import Objective
 from .paths import check_output_file
-from .problem import Problem, add_problem_options, problem_from_args
+from .problem import Problem, add_problem_options, problem_flags, problem_from_args
 from .requirements import EXAMPLE, Requirement, load_requirements, parse_requirement
-from .storage import DEFAULT_STORAGE, client_commands
-from .study import SAMPLERS, GracefulStop, counts, named_constraints, pareto_front
+from .storage import client_commands
+from .study import GracefulStop, counts, named_constraints, pareto_front
 from .tables import format_table
 from .verdict import verdict_table, violations_text
 
@@ -94,25 +99,45 @@ class SearchResult:
         return verdict_table(self.verdict, f"trial {self.exported.number}")
 
 
-def run_search(cfg: SearchConfig, log: Callable[[str], None] = print, restore_signals: bool = True) -> SearchResult:
+def run_search(cfg: SearchConfig, log: Callable[[str], None] = print, restore_signals: bool = True,
+               terms: Mapping[str, str] | None = None) -> SearchResult:
     """The command's job: `tune`'s (tuning.job.execute) with the Ctrl-C handlers installed, then the export of
     the best feasible gains (or the least violating under `<export>.infeasible.yaml`). The handlers are restored
     on return unless restore_signals is False (the CLI keeps them, so that a late Ctrl-C while the process ends
-    changes nothing)."""
-    cfg.validate()
-    name = cfg.study or cfg.problem().study_name()
-    export_path = Path(cfg.export) if cfg.export else Path("runs") / f"{name}.yaml"
-    check_output_file(export_path, "--export")  # before any trial: a run must not end on an unwritable path
-    check_output_file(infeasible_path(export_path), "--export")
-    with GracefulStop(restore=restore_signals) as stop:  # held to the end: a late Ctrl-C cannot cut the export
-        res = execute(cfg, stop, log)
-        path = None
-        if res.exported is not None:
-            # the replay decides too: gains the 1 ms replay finds violating never take the asked name
-            path = res.save(export_path if res.feasible else infeasible_path(export_path))
+    changes nothing). terms: how errors and log lines name the fields (default: `flags()`, the command's)."""
+    terms = flags(type(cfg.problem)) if terms is None else terms
+    with said_in(terms):
+        cfg.validate()
+        name = cfg.study or cfg.problem.study_name()
+        export_path = Path(cfg.export) if cfg.export else Path("runs") / f"{name}.yaml"
+        check_output_file(export_path, "export")  # before any trial: a run must not end on an unwritable path
+        check_output_file(infeasible_path(export_path), "export")
+        with GracefulStop(restore=restore_signals) as stop:  # held to the end: a late Ctrl-C cannot cut the export
+            res = execute(cfg, stop, log, terms=terms)
+            path = None
+            if res.exported is not None:
+                # the replay decides too: gains the 1 ms replay finds violating never take the asked name
+                path = res.save(export_path if res.feasible else infeasible_path(export_path))
     return SearchResult(res.study, res.objective, res.best_trial, res.least_violating, path,
                         res.verdict_rows, res.interrupted, res.aborted, res.wall, res.n_run, cfg, res.refine_wall,
                         res.refine_budget, res)
+
+
+def flags(problem_cls: type[Problem] = Problem) -> dict[str, str]:
+    """How this command names each field: the run options' flags, the Problem's and the drive's."""
+    return {**run_flags(), **{k: v[0] for k, v in problem_flags(problem_cls).items()},
+            **{k: "--" + k.replace("_", "-") for k in DRIVE_OPTIONS}}
+
+
+@contextlib.contextmanager
+def said_in(terms: Mapping[str, str]):
+    """Bad input raised inside is said in `terms` (a command: its flags)."""
+    try:
+        yield
+    except (InputError, RunError) as exc:
+        if not exc.names:
+            raise
+        raise exc.said_in(terms) from None
 
 
 def infeasible_path(path: Path) -> Path:
@@ -121,8 +146,8 @@ def infeasible_path(path: Path) -> Path:
 
 
 def parse_requirements(texts: list[str], files: list[str]) -> tuple[Requirement, ...]:
-    reqs = [r for f in files for r in load_requirements(f)]
-    return tuple(reqs + [parse_requirement(t) for t in texts])
+    reqs = [r for f in files for r in load_requirements(f, "--requirements")]
+    return tuple(reqs + [parse_requirement(t, "--require") for t in texts])
 
 
 def add_requirement_options(ap: ArgumentParser) -> None:
@@ -134,61 +159,39 @@ def add_requirement_options(ap: ArgumentParser) -> None:
                    help="a YAML file 'require: [rms<=0.2mrad, ...]', repeatable")
 
 
+def add_run_options(ap: ArgumentParser, fields: tuple[str, ...] | None = None) -> None:
+    """Register the run options (SearchConfig's fields with a flag), or just those in `fields`, with their
+    defaults (tuning.job.RUN)."""
+    groups: dict[str, object] = {}
+    for f in run_options():
+        if fields is not None and f.name not in fields:
+            continue
+        kw = dict(f.metadata["kwargs"])
+        group = kw.pop("group", None)
+        if group is None:
+            g = ap
+        elif (g := groups.get(group)) is None:
+            g = groups[group] = ap.add_mutually_exclusive_group()
+        if kw.get("action") != "store_false":
+            kw.setdefault("default", f.default)
+        g.add_argument(f.metadata["flag"], dest=f.name, **kw)
+
+
 def build_parser(problem_cls: type[Problem] = Problem) -> ArgumentParser:
     """The run options, then every field of `problem_cls` (tuning/problem.py) as its options."""
     ap = ArgumentParser(prog="python -m tuning.search", description=__doc__.splitlines()[0])
-    n = ap.add_mutually_exclusive_group()
-    n.add_argument("--trials", type=int, default=RUN.trials, metavar="N",
-                   help="new trials this command runs, in total (0: export only; --refine adds its own trials)")
-    n.add_argument("--total", type=int, default=None, metavar="N",
-                   help="run until the study holds N trials in total (finishes an interrupted job)")
-    ap.add_argument("--timeout", type=float, default=None, metavar="S",
-                    help="stop after this many seconds (default: no limit): the search's trials, and a --refine "
-                         "after them (the search then gets what --refine-time leaves, by default half)")
-    ap.add_argument("--sampler", choices=SAMPLERS, default=RUN.sampler,
-                    help="Optuna sampler (default tpe; nsga2 with --multi-objective)")
-    ap.add_argument("--seed", type=int, default=None,
-                    help="seed of the sampler, and of the random disturbance and the robust draws unless "
-                         "--disturbance-seed or --robust-seed says otherwise (default: none, and 0 for those two)")
-    ap.add_argument("--storage", default=DEFAULT_STORAGE, metavar="URL",
-                    help="Optuna storage: journal:PATH (a journal file, safe for several processes on one host), "
-                         "sqlite:///PATH or postgresql://... (several hosts)")
-    ap.add_argument("--study", default=None, metavar="NAME", help="study name (default derived, e.g. bsmc-s2-ise)")
-    ap.add_argument("--export", default=None, metavar="PATH.yaml",
-                    help="gains YAML to write (default runs/<study>.yaml; <name>.infeasible.yaml when no trial "
-                         "meets the requirements)")
-    ap.add_argument("--no-summary", action="store_true", help="skip the baseline-against-best replay table")
-    ap.add_argument("--workers", type=int, default=RUN.workers, metavar="N",
-                    help="worker processes on this machine (each its own integrator)")
-    ap.add_argument("--heartbeat", type=float, default=RUN.heartbeat, metavar="S",
-                    help="seconds between worker heartbeats")
-    ap.add_argument("--grace", type=float, default=RUN.grace, metavar="S",
-                    help="seconds without a heartbeat before a RUNNING trial counts as dead and is marked FAIL")
-    ap.add_argument("--refine", nargs="?", const=1, default=RUN.refine, type=int, metavar="N",
-                    help="after the search, refine the best N feasible trials with IPOPT on smooth forms of the cost "
-                         "and requirements, each refined point a trial of the study (N = 1 without a number; "
-                         "0: off; scenarios 1 and 2 only; docs/refine.md)")
-    ap.add_argument("--refine-time", type=float, default=None, metavar="S",
-                    help="wall-time budget of --refine in seconds, building its model included (default: as long "
-                         "as the search's trials took in this run; with --trials 0, the study's trials' durations; "
-                         "never past --timeout; below 10 s nothing is refined)")
-    add_problem_options(ap, problem_cls)
+    add_run_options(ap)
+    add_problem_options(ap, problem_cls, command="tuning.search")
     return ap
 
 
-def config_from_args(a, problem_cls: type[Problem] = Problem) -> SearchConfig:
-    check_sampler(sampler_name(a.sampler, a.multi_objective), a.multi_objective)  # the first thing it says
+def config_from_args(a, problem_cls: type[Problem] = Problem, **run) -> SearchConfig:
+    """The SearchConfig the parsed options describe (run: fields the caller sets itself)."""
+    with said_in(flags(problem_cls)):
+        check_sampler(sampler_name(a.sampler, a.multi_objective), a.multi_objective)  # the first thing it says
     p = problem_from_args(a, problem_cls)
-    return SearchConfig(
-        scenarios=p.scenarios, controller=p.controller, trials=a.trials, total=a.total, timeout=a.timeout,
-        sampler=a.sampler, cost=p.cost, effort_weight=p.effort_weight, max_torque=p.max_torque,
-        requirements=p.requirements, multi_objective=p.multi_objective, storage=a.storage, study=a.study,
-        export=a.export, summary=not a.no_summary, robust=p.robust, robust_cvar=p.robust_cvar, workers=a.workers,
-        heartbeat=a.heartbeat, grace=a.grace, formulation=p.formulation, trajectory=p.trajectory, start=p.start,
-        disturbance=p.disturbance, seed=a.seed, disturbance_scale=p.disturbance_scale, drive=dict(p.drive),
-        refine=a.refine, refine_time=a.refine_time, duration=p.duration, disturbance_seed=p.disturbance_seed,
-        robust_seed=p.robust_seed, given=p,
-    )
+    given = {f.name: getattr(a, f.name) for f in run_options() if hasattr(a, f.name)}
+    return SearchConfig(p, **{**given, **run})
 
 
 def report(res: SearchResult) -> None:

@@ -46,8 +46,8 @@ import contextlib
 import json
 import os
 import shlex
-import sys
 import time
+import warnings
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -60,7 +60,7 @@ import optuna
 from optuna.storages import JournalStorage, RDBStorage
 from optuna.storages.journal import JournalFileBackend, JournalFileOpenLock, JournalFileSymlinkLock
 
-from model.errors import InputError, RunError
+from model.errors import InputError, RunError, RunWarning
 
 DEFAULT_STORAGE = "journal:runs/optuna-journal.log"
 TORN_SUFFIX = ".torn"
@@ -194,7 +194,7 @@ class JournalLock:
 
 
 def _warn(msg: str) -> None:
-    print(f"warning: {msg}", file=sys.stderr, flush=True)
+    warnings.warn(msg, RunWarning, stacklevel=3)
 
 
 def keep_torn(path: str | os.PathLike, pieces: list[bytes]) -> Path:
@@ -316,20 +316,20 @@ def _check_writable_file(path: Path, what: str) -> None:
     parent = path.parent if str(path.parent) else Path(".")
     if path.exists():
         if path.is_dir() or not os.access(path, os.W_OK):
-            raise StorageError(f"{what}: {path} is not a writable file")
+            raise StorageError(f"{what}: {path} is not a writable file", names=(what,))
         return
     probe = parent
     while not probe.exists():  # the nearest existing ancestor must let us create the folders
         probe = probe.parent
     if not probe.is_dir() or not os.access(probe, os.W_OK | os.X_OK):
-        raise StorageError(f"{what}: cannot create {path} ({probe} is not writable)")
+        raise StorageError(f"{what}: cannot create {path} ({probe} is not writable)", names=(what,))
 
 
 def _check_existing_file(path: Path, what: str) -> None:
     if not path.exists():
-        raise StorageError(f"{what}: {path} does not exist")
+        raise StorageError(f"{what}: {path} does not exist", names=(what,))
     if path.is_dir() or not os.access(path, os.R_OK):
-        raise StorageError(f"{what}: {path} is not a readable file")
+        raise StorageError(f"{what}: {path} is not a readable file", names=(what,))
 
 
 def storage_path(url: str) -> Path | None:
@@ -345,13 +345,13 @@ def check_storage(url: str, create: bool = True) -> None:
     """Validate without creating anything; with create=False the file must exist already."""
     path = storage_path(url)
     if path is not None:
-        (_check_writable_file if create else _check_existing_file)(path, "--storage")
+        (_check_writable_file if create else _check_existing_file)(path, "storage")
     elif url.startswith(("postgresql", "mysql")):
         pass  # reachability is checked on open
     else:
         raise StorageError(
-            f"--storage: unsupported URL {url!r} (expected journal:PATH, PATH.log, sqlite:///PATH or postgresql://...)"
-        )
+            f"storage: unsupported URL {url!r} (expected journal:PATH, PATH.log, sqlite:///PATH or postgresql://...)",
+            names=("storage",))
 
 
 def open_storage(url: str, heartbeat_interval: int | None = None, grace_period: int | None = None,
@@ -377,11 +377,11 @@ def open_storage(url: str, heartbeat_interval: int | None = None, grace_period: 
         raise
     except OSError as exc:
         if storage_path(url) is not None:  # a file we cannot create or open: the path is the bad input
-            raise StorageError(f"--storage: cannot open {url!r}: {exc}") from None
-        raise StorageUnavailable(f"--storage: cannot open {url!r}: {exc}") from None
+            raise StorageError(f"storage: cannot open {url!r}: {exc}", names=("storage",)) from None
+        raise StorageUnavailable(f"storage: cannot open {url!r}: {exc}", names=("storage",)) from None
     except Exception as exc:  # sqlalchemy / driver errors: unreachable server, bad credentials, not a journal
         msg = str(exc).strip().splitlines()[0] if str(exc).strip() else exc.__class__.__name__
-        raise StorageUnavailable(f"--storage: cannot open {url!r}: {msg}") from None
+        raise StorageUnavailable(f"storage: cannot open {url!r}: {msg}", names=("storage",)) from None
 
 
 def client_commands(url: str, study_name: str) -> list[str]:

@@ -7,7 +7,6 @@ import signal
 import sys
 import threading
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 import optuna
@@ -18,26 +17,11 @@ from model import DeltaParams
 from model.errors import InputError
 
 from .gains_io import GainsFile
-from .objective import Objective
 from .space import params_to_gains
 
 SAMPLERS = ("tpe", "cmaes", "random", "nsga2")
 CONSTRAINT_AWARE = ("tpe", "nsga2")  # CMA-ES and random sample blind to constraints
 MULTI_OBJECTIVE = ("tpe", "nsga2", "random")
-
-
-def config(obj: Objective, multi_objective: bool) -> dict[str, Any]:
-    """What defines a study's objective (a resumed study must match it): the stored config of the Problem this
-    Objective scores (`Problem.config`, the one home of its layout)."""
-    from .problem import Problem
-
-    return Problem(
-        controller=obj.controller, scenarios=obj.scenarios, cost=obj.cost, effort_weight=obj.effort_weight,
-        multi_objective=multi_objective, requirements=obj.requirements, max_torque=obj.max_torque,
-        trajectory=obj.trajectory, start=obj.start, duration=obj.duration, disturbance=obj.disturbance,
-        disturbance_scale=obj.disturbance_scale, disturbance_seed=obj.seed, formulation=obj.formulation,
-        drive=obj.drive, robust=obj.robust, robust_cvar=obj.robust_cvar, robust_seed=obj.robust_seed,
-    ).config()
 
 
 def derived_seed(seed: int | None, n_existing: int, worker: int = 0) -> int | None:
@@ -56,7 +40,7 @@ def make_sampler(name: str, seed: int | None, multi_objective: bool, n_params: i
         return optuna.samplers.RandomSampler(seed=seed)
     if name == "nsga2":
         return optuna.samplers.NSGAIISampler(seed=seed, population_size=max(8, min(50, 2 * n_params)))
-    raise InputError(f"--sampler: expected one of {', '.join(SAMPLERS)}, got {name!r}")
+    raise InputError(f"sampler: expected one of {', '.join(SAMPLERS)}, got {name!r}", names=("sampler",))
 
 
 def feasible(t: optuna.trial.FrozenTrial) -> bool:

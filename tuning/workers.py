@@ -22,12 +22,15 @@ import socket
 import sys
 import threading
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import optuna
 from optuna.storages import BaseStorage, RDBStorage
 from optuna.trial import TrialState
+
+from model.errors import RunWarning, one_line_warning
 
 from .objective import Objective, TrialFailed
 from .storage import open_storage
@@ -125,8 +128,8 @@ class Heartbeat:
             except Exception as exc:  # a storage hiccup: say so, keep beating
                 failed += 1
                 if failed == 1:
-                    print(f"warning: heartbeat of trial {self.trial.number} failed ({exc.__class__.__name__}: "
-                          f"{exc}); retrying", file=sys.stderr)
+                    warnings.warn(f"heartbeat of trial {self.trial.number} failed ({exc.__class__.__name__}: "
+                                  f"{exc}); retrying", RunWarning, stacklevel=1)
 
     def __enter__(self) -> Heartbeat:
         self.trial.set_user_attr("heartbeat", time.time())
@@ -170,8 +173,12 @@ def run_trials(study: optuna.Study, storage: BaseStorage, spec: RunSpec, claim: 
             raise
         else:
             frozen = _tell(study, trial, number, spec, values=values)
-            for cb in callbacks:  # outside Optuna's optimize: a callback stops the run with stop.request()
-                cb(study, frozen)
+            if callbacks:
+                with _as_in_optimize(study):
+                    for cb in callbacks:
+                        cb(study, frozen)
+                if _stop_flag(study):  # a callback called study.stop(), as under Optuna's optimize
+                    stop.request()
 
     try:
         while not stop.requested:
@@ -186,6 +193,30 @@ def run_trials(study: optuna.Study, storage: BaseStorage, spec: RunSpec, claim: 
     return stop.requested
 
 
+@contextlib.contextmanager
+def _as_in_optimize(study: optuna.Study):
+    """Callbacks run as under Optuna's optimize, where `study.stop()` is allowed (outside, Optuna refuses it).
+    Optuna keeps that state in private attributes; without them the callbacks just run."""
+    local = getattr(study, "_thread_local", None)
+    if local is None or not hasattr(study, "_stop_flag"):
+        yield
+        return
+    before = getattr(local, "in_optimize_loop", False)
+    local.in_optimize_loop = True
+    try:
+        yield
+    finally:
+        local.in_optimize_loop = before
+
+
+def _stop_flag(study: optuna.Study) -> bool:
+    """study.stop() was called (and is now taken: the flag is cleared)."""
+    if getattr(study, "_stop_flag", False):
+        study._stop_flag = False
+        return True
+    return False
+
+
 def _tell(study: optuna.Study, trial: optuna.Trial, number: int, spec: RunSpec, **kw):
     """Tell the trial's end and return its FrozenTrial. If another worker reaped it meanwhile (Optuna refuses the
     tell), say so and return None: the caller goes on."""
@@ -194,8 +225,9 @@ def _tell(study: optuna.Study, trial: optuna.Trial, number: int, spec: RunSpec, 
     except (ValueError, RuntimeError):
         if not was_reaped(study, number):
             raise
-        print(f"warning: trial {number} (pid {os.getpid()}) was marked FAIL by another worker while it ran (no "
-              f"heartbeat for {spec.grace:g} s: a stopped or suspended process?); going on", file=sys.stderr)
+        warnings.warn(f"trial {number} (pid {os.getpid()}) was marked FAIL by another worker while it ran (no "
+                      f"heartbeat for {spec.grace:g} s: a stopped or suspended process?); going on", RunWarning,
+                      stacklevel=2)
         return None
 
 
@@ -211,6 +243,7 @@ def was_reaped(study: optuna.Study, number: int | None) -> bool:
 
 def _worker(spec: RunSpec, index: int, counter, limit: int, deadline: float, halt, done) -> None:
     optuna.logging.set_verbosity(optuna.logging.ERROR)
+    warnings.showwarning = one_line_warning  # a child process: its warnings are lines on stderr, as the command's
     stop = GracefulStop(restore=False, quiet=True)
     with stop:
         study, storage = open_study(spec, index)
