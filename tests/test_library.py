@@ -150,3 +150,29 @@ def test_a_callback_stops_the_run_with_study_stop_as_under_optimize():
     res = tune(Problem(controller="pd", scenarios=(1,), duration=2.0), n_trials=10, seed=1, callbacks=[cb],
                verdict=False)
     assert seen == [0, 1, 2] and len(res.study.trials) == 3 and res.interrupted
+
+
+def test_jobs_in_several_threads_at_once_give_the_trials_they_give_alone():
+    """Each thread builds its own loops, JIT-compiling them at the same time as the others. The build used to
+    change the process's working folder, where CasADi writes the generated C source: two threads then compiled
+    each other's source (wrong values, NaN warnings, crashes). Now each build writes in its own folder."""
+    problems = {1: Problem(controller="pd", scenarios=(1,), duration=2.0),
+                2: Problem(controller="pd", scenarios=(1,), duration=2.5),
+                3: Problem(controller="bsp", scenarios=(1,), duration=2.0)}
+    together: dict = {}
+
+    def job(seed: int) -> None:
+        try:
+            res = tune(problems[seed], n_trials=6, seed=seed, verdict=False)
+            together[seed] = [t.values for t in res.study.trials]
+        except BaseException as exc:  # noqa: BLE001 (reported below)
+            together[seed] = exc
+
+    threads = [threading.Thread(target=job, args=(s,)) for s in problems]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    for seed, p in problems.items():
+        alone = [t.values for t in tune(p, n_trials=6, seed=seed, verdict=False).study.trials]
+        assert together[seed] == alone, seed

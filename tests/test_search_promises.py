@@ -141,9 +141,9 @@ def test_same_seed_replays_the_same_trials(tmp_path, capsys):
 
 
 # ---------------------------------------------------------------- 4. two commands on one new study
-# Two processes, not two threads: two threads each with its own ClosedLoop still corrupt each other's runs
-# here (CasADi NaN warnings, then a segmentation fault). Forked, each command has its own copy of the loops
-# built here, and of the wrappers the test installs before the fork.
+# Two processes, as two commands are: forked, each has its own copy of the loops built here, and of the wrappers
+# the test installs before the fork. (Two threads once corrupted each other's runs here: the JIT build changed
+# the process's working folder; see the README's "Threads and processes".)
 FORK = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else None
 needs_fork = pytest.mark.skipif(FORK is None, reason="needs fork(): the commands inherit the test's wrappers")
 ROLE = {"name": "test"}  # which command this process is: cmd0, cmd1 (set in each child)

@@ -122,7 +122,46 @@ def _read_seed(a: argparse.Namespace, dest: str) -> int | None:
 
 @dataclass(frozen=True)
 class Problem:
-    """What a trial scores. Units in the comments; every field is validated, and an error names it.
+    """What a trial scores. Every field is validated, and a ProblemError names it.
+
+    Parameters
+    ----------
+    controller : str or Controller subclass
+        The law to tune: a name of `controllers.CONTROLLERS`, or a registered Controller class (taken by its name).
+    scenarios : tuple of int
+        The scenarios each trial runs (1 nominal, 2 disturbed, 3 drive limits, 4 robust).
+    cost : {'ise', 'iae', 'itae'}
+        The tracking cost on e1, summed over the joints and scenarios.
+    effort_weight : float
+        Weight on the control effort, normalised by the baseline's (0: none).
+    multi_objective : bool
+        One objective per scenario (a Pareto front) instead of their sum.
+    requirements : tuple of Requirement or str
+        Requirements beyond the default "no worse than the default gains" (docs/requirements.md).
+    max_torque : float, optional
+        N m, a peak |tau_cmd| limit that replaces the peak requirement.
+    trajectory, start : str
+        The reference path, and the start pose ('home' at rest, or 'reference' on the path at t = 0).
+    duration : float
+        s, the horizon of every run (more than 1 s: the RMS after 1 s needs a window).
+    disturbance : str
+        'scenario' keeps the scenario's own joint-torque disturbance, else one of `DISTURBANCE_KINDS`.
+    disturbance_scale : float
+        Amplitude factor of the disturbance.
+    disturbance_seed : int
+        Seed of a random disturbance.
+    formulation : {'ode', 'reduced', 'lagrange'}
+        The plant model (docs/model.md).
+    drive : mapping
+        Drive fields overriding the scenarios' own (tau_max N m, sample_rate Hz, ...; tuning.cli.DRIVE_OPTIONS).
+    robust, robust_cvar, robust_seed : int, float or None, int
+        Score each scenario over `robust` random draws (0: off), by their mean or the CVaR at alpha `robust_cvar`;
+        the draws' seed.
+
+    Raises
+    ------
+    ProblemError
+        A field with a bad value (an InputError; `.field` names it).
 
     Examples
     --------

@@ -123,9 +123,24 @@ def export(
 
 @dataclass
 class GracefulStop:
-    """First SIGINT/SIGTERM: finish the running trial, then stop. Second: abort the running
-    trial, which Optuna marks FAIL. The abort is raised only inside a simulation (see
-    `simulating`), never in the middle of a storage write."""
+    """A graceful stop: the first request finishes the running trial, then stops; a second aborts the running
+    trial, which Optuna marks FAIL. The abort is raised only inside a simulation (see `simulating`), never in the
+    middle of a storage write.
+
+    A caller passes one to `tune(stop=...)` and calls `request()` (from a GUI's stop button, its own signal
+    handler or another thread). Used as a context manager in the main thread, it installs itself as the SIGINT
+    and SIGTERM handler (what the commands do) and restores the previous handlers on exit unless `restore` is
+    False.
+
+    Attributes
+    ----------
+    requested, aborted : bool
+        A stop was requested; a second request aborted the running trial.
+    restore : bool
+        Restore the previous signal handlers on exit (False for a command: a late signal then only sets a flag).
+    quiet : bool
+        Say nothing on a request (worker processes: the command says it once).
+    """
 
     requested: bool = False
     aborted: bool = False
