@@ -25,21 +25,21 @@ import numpy as np
 
 from model import DeltaParams, DeltaRobot
 from model.dae import IntegratorOptions, compiled, make_formulation, make_integrator
-from model.disturbances import disturbance
 from model.errors import InputError, check_horizon
 from model.scenarios import LoopSettings, Scenario, get_scenario
-from model.trajectories import HOME, make_reference
+from model.trajectories import Reference
 
-from .base import Gains, get_controller
-from .drive import BIG, applied, drive_values, friction, sensing_values
+from .base import Controller, Gains
+from .drive import BIG
 from .errors import SimulationError
-from .layout import DRIVE_BLOCKS, ParamLayout
-from .results import CONVERGENCE_BAND, QUAD_NAMES, SETTLE_AFTER, CostResult, SimResult, quadrature_integrand
+from .graph import DEFAULT_OPTIONS, START_POSES, LoopGraph
+from .layout import ParamLayout, VectorLayout
+from .results import CONVERGENCE_BAND, QUAD_NAMES, SETTLE_AFTER, CostResult, SimResult
+from .sampled import SampledLoop
 
-START_POSES = ("home", "reference")
+__all__ = ["DEFAULT_OPTIONS", "SHARED_LOOPS", "START_POSES", "TRACK_DT", "ClosedLoop", "SimulationError",
+           "shared_loop", "simulate", "solver_warnings"]
 
-# Default closed-loop tolerances: within 1e-5 rad of a reltol-1e-10 run (tested).
-DEFAULT_OPTIONS = IntegratorOptions(reltol=1e-6, abstol=1e-8, max_num_steps=200_000)
 TRACK_DT = 1e-3  # s, the output grid of a tracked cost run (convergence time and RMS, as a 1 ms replay reads them)
 
 
@@ -53,7 +53,8 @@ def solver_warnings(text: str) -> tuple[str, ...]:
 class ClosedLoop:
     """The closed loop for one controller, built once for its settings.
 
-    controller: a name of controllers.CONTROLLERS (pd | bsp | bsmc | bsmc-lyap | ctc | stsmc); settings:
+    controller: a name of controllers.CONTROLLERS (pd | bsp | bsmc | bsmc-lyap | ctc | stsmc) or a Controller
+    subclass, registered or not (the loop keeps its name in `controller`, the class in `controller_cls`); settings:
     what shapes the graph (LoopSettings: formulation, trajectory, sampling, soft start, integrator
     options); a loop with a sample rate runs the sampled-data loop, one without it the continuous one.
     params: the plant's DeltaParams; nominal: the controller's model (the plant's if None);
@@ -62,10 +63,12 @@ class ClosedLoop:
 
     The integrator's differential states are the formulation's (form.nx) followed by the law's own
     states xc (n_state, e.g. the super-twisting integral; none for a static law): nx = form.nx + n_state,
-    xc at x[i_xc]. The quadratures, the tracker and the outputs read the plant part only.
+    xc at x[i_xc] (`states`, blocks "plant" and "xc"). The quadratures, the tracker and the outputs read the
+    plant part only. The law, reference, robots and parameter layout are the `graph`'s (a LoopGraph), which
+    the sampled loop builds on too.
     """
 
-    controller: str
+    controller: str | type[Controller]
     settings: LoopSettings = field(default_factory=LoopSettings)
     params: DeltaParams = field(default_factory=DeltaParams)
     nominal: DeltaParams | None = None
@@ -81,46 +84,64 @@ class ClosedLoop:
 
     @property
     def options(self) -> IntegratorOptions:
-        return self.settings.options or DEFAULT_OPTIONS
+        return self.graph.options
+
+    # what the graph holds, read where the loop is at hand
+    @property
+    def controller_cls(self) -> type[Controller]:
+        return self.graph.controller_cls
+
+    @property
+    def gains_cls(self) -> type[Gains]:
+        return self.graph.gains_cls
+
+    @property
+    def plant(self) -> DeltaRobot:
+        return self.graph.plant
+
+    @property
+    def nominal_robot(self) -> DeltaRobot:
+        return self.graph.nominal_robot
+
+    @property
+    def reference(self) -> Reference:
+        return self.graph.reference
+
+    @property
+    def law(self) -> Controller:
+        return self.graph.law
+
+    @property
+    def layout(self) -> ParamLayout:
+        return self.graph.layout
 
     def __post_init__(self) -> None:
         t_build = time.perf_counter()
         if not isinstance(self.settings, LoopSettings):
             raise TypeError(f"settings: expected LoopSettings, got {type(self.settings).__name__}")
         self.settings = self.settings.resolved("reduced")
-        cls = get_controller(self.controller)
-        self.controller = cls.name  # a Controller subclass is accepted where a name is
-        self.gains_cls = cls.gains_cls
-        self.plant = DeltaRobot(self.params)
-        self.nominal_robot = self.plant if self.nominal in (None, self.params) else DeltaRobot(self.nominal)
-        self.reference = make_reference(self.trajectory, self.nominal_robot, self.settings.soft_start)
-        self.law = cls(self.nominal_robot, self.reference, **self.controller_options)
-        self.form = make_formulation(self.formulation, self.plant)
+        g = self.graph = LoopGraph(self.controller, self.settings, self.params, self.nominal, self.controller_options)
+        self.controller = g.name  # a Controller subclass is accepted where a name is; the loop reads its name
+        self.form = make_formulation(self.formulation, g.plant)
 
-        self.layout = ParamLayout.closed_loop(self.gains_cls.size())
         # differential states: the formulation's, then the controller's own (none for a static law)
-        self.nx = self.form.nx + self.law.n_state
-        self.i_xc = slice(self.form.nx, self.nx)
+        self.states: VectorLayout = g.state_layout(self.form.nx)
+        self.nx = self.states.size
+        self.i_xc = self.states.slice("xc")
         t = ca.SX.sym("t")
         x = ca.SX.sym("x", self.nx)
         z = ca.SX.sym("z", self.form.nz)
-        x_plant = x if self.law.n_state == 0 else x[: self.form.nx]
-        p, self.symbols = self.layout.symbols()  # named blocks of p, for this graph and the sampled loop's
-        self.p_sym = p
-        k, q, lim = self.symbols["gains"], self.symbols["disturbance"], self.symbols["tau_limit"]
-        dv = self.layout.pick(self.symbols, DRIVE_BLOCKS)
+        parts = self.states.split(x)
+        x_plant = parts["plant"]
+        p = g.p
 
         theta, dtheta = self.form.joints(x_plant)
-        tau_cmd, xc_dot = self.law.dynamics(t, theta, dtheta, x[self.i_xc], k)
-        tau = applied(tau_cmd, dtheta, dv)
-        d = disturbance(t, q)
-        ode, alg = self.form.dae(x_plant, z, tau - friction(dtheta, dv), d, dv["phys"])
+        tau_cmd, xc_dot = g.command(t, theta, dtheta, parts["xc"])
+        tau, d, ode, alg = g.plant_dynamics(self.form, t, x_plant, z, dtheta, tau_cmd)
         ode = ca.vertcat(ode, xc_dot)
-        th_d = self.reference.joint(t)[0]
-        e1 = theta - th_d
-        quad = quadrature_integrand(t, e1, tau, tau_cmd, lim)
+        th_d, quad = g.costs(t, theta, tau, tau_cmd)
         self._dae = {"t": t, "x": x, "z": z, "p": p, "ode": ode, "alg": alg, "quad": quad}
-        p_ref = self.reference.cartesian(t)[0]
+        p_ref = g.reference.cartesian(t)[0]
         self.outputs = ca.Function(
             "outputs", [t, x, z, p],
             [theta, dtheta, th_d, tau, tau_cmd, self.form.platform(x_plant, z), p_ref, d],
@@ -128,7 +149,7 @@ class ClosedLoop:
             ["theta", "dtheta", "theta_ref", "tau", "tau_cmd", "platform", "platform_ref", "d"],
         )
         self._integrators: dict[tuple, ca.Function] = {}
-        self._sampled: dict[float, object] = {}  # SampledLoop per duration
+        self._sampled: dict[float, SampledLoop] = {}  # per duration
         self._outputs_fast: ca.Function | None = None  # compiled on the first dense run
         self._outputs_maps: dict[int, ca.Function] = {}
         self._trackers: dict[tuple, ca.Function] = {}  # convergence and late RMS on tracked grids
@@ -151,60 +172,36 @@ class ClosedLoop:
         return F
 
     def parameters(self, gains: Gains, scenario: Scenario, tau_limit=None) -> np.ndarray:
-        """The parameter vector (see `layout`) for one run: gains, disturbance, tuning torque limit, drive."""
-        if not isinstance(gains, self.gains_cls):
-            raise TypeError(
-                f"gains: expected {self.gains_cls.__name__} for {self.controller}, got {type(gains).__name__}"
-            )
-        lim = np.full(3, np.inf) if tau_limit is None else np.broadcast_to(np.asarray(tau_limit, float), (3,))
-        lim = np.where(np.isfinite(lim), lim, BIG)
-        return self.layout.pack({"gains": gains.vector(), "disturbance": scenario.disturbance.vector(),
-                                 "tau_limit": lim, **drive_values(scenario.drive, self.plant),
-                                 **sensing_values(scenario.drive, self.settings.sample_rate)})
+        """The parameter vector (see `layout`) for one run: gains, disturbance, tuning torque limit, drive
+        (`LoopGraph.parameters`)."""
+        return self.graph.parameters(gains, scenario, tau_limit)
 
     def start_pose(self, start: str, offset=None) -> tuple[np.ndarray, np.ndarray]:
         """theta0, theta'0 (rad, rad/s): home at rest, or on the reference at t = 0; plus offset (3,) rad."""
-        if start == "home":
-            theta0 = self.plant.inverse_kinematics(HOME)
-            dtheta0 = np.zeros(3)
-        elif start == "reference":
-            th, dth, _ = self.reference.joint(0.0)
-            theta0, dtheta0 = np.asarray(th).ravel(), np.asarray(dth).ravel()
-        else:
-            raise InputError(f"start: unknown {start!r}, expected one of {', '.join(START_POSES)}")
-        if offset is not None:
-            theta0 = theta0 + np.broadcast_to(np.asarray(offset, float), (3,))
-        return theta0, dtheta0
+        return self.graph.start_pose(start, offset)
 
     def initial_state(self, start: str, p: np.ndarray, offset=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """x0 (the plant's, then the controller states xc(0)), z0 (consistent) and the command at t = 0,
         tau_cmd(0) (3,) N m."""
         theta0, dtheta0 = self.start_pose(start, offset)
         xc0 = self.law.initial_xc()
-        x_probe = np.zeros(self.nx)
-        x_probe[self.form.i_theta], x_probe[self.form.i_dtheta], x_probe[self.i_xc] = theta0, dtheta0, xc0
+        probe = np.zeros(self.form.nx)
+        probe[self.form.i_theta], probe[self.form.i_dtheta] = theta0, dtheta0
+        x_probe = self.states.pack({"plant": probe, "xc": xc0})
         outs = self.outputs(0.0, x_probe, np.zeros(self.form.nz), p)
         phys = self.layout.unpack(p)["phys"]
         x0, z0 = self.form.initial(theta0, dtheta0, np.asarray(outs[3]).ravel(), np.asarray(outs[7]).ravel(), phys)
         # the law sees theta, theta' (and its own xc) only: the same command as at (x0, z0)
-        return np.concatenate([x0, xc0]), z0, np.asarray(outs[4]).ravel()
+        return self.states.pack({"plant": x0, "xc": xc0}), z0, np.asarray(outs[4]).ravel()
 
     def meta(self, scenario: Scenario, start: str, duration: float) -> dict:
-        return {
-            "controller": self.controller, "scenario": scenario.number, "start": start,
-            "trajectory": self.trajectory, "formulation": self.settings.label,
-            "disturbance": scenario.disturbance.kind, "duration": float(duration),
-            "tau_max": scenario.drive.tau_max, "sample_rate": self.settings.sample_rate,
-            "soft_start": self.settings.soft_start,
-        }
+        return self.graph.meta(scenario, start, duration)
 
-    def sampled(self, duration: float):
+    def sampled(self, duration: float) -> SampledLoop:
         """The sampled-data loop at the settings' rate over `duration` s (built once, then cached)."""
-        from .sampled import SampledLoop
-
         key = float(duration)
         if key not in self._sampled:
-            self._sampled[key] = SampledLoop(self, float(self.settings.sample_rate), key)
+            self._sampled[key] = SampledLoop(self.graph, float(self.settings.sample_rate), key)
         return self._sampled[key]
 
     def check_scenario(self, scenario: Scenario) -> None:
@@ -358,8 +355,8 @@ SHARED_LOOPS = 16  # loops kept per thread by shared_loop, the least recently us
 _shared = threading.local()
 
 
-def shared_loop(controller: str, settings: LoopSettings | None = None, params: DeltaParams | None = None,
-                nominal: DeltaParams | None = None) -> ClosedLoop:
+def shared_loop(controller: str | type[Controller], settings: LoopSettings | None = None,
+                params: DeltaParams | None = None, nominal: DeltaParams | None = None) -> ClosedLoop:
     """The ClosedLoop for these arguments, built once per thread and kept.
 
     A second tuning job, objective or replay with the same settings in this process reuses the graph and its
@@ -368,8 +365,8 @@ def shared_loop(controller: str, settings: LoopSettings | None = None, params: D
 
     Parameters
     ----------
-    controller : str
-        A name of `controllers.CONTROLLERS`.
+    controller : str or Controller subclass
+        A name of `controllers.CONTROLLERS`, or a Controller subclass (registered or not), kept under the class.
     settings : LoopSettings, optional
         What shapes the graph; the defaults when None.
     params, nominal : DeltaParams, optional
@@ -395,7 +392,7 @@ def shared_loop(controller: str, settings: LoopSettings | None = None, params: D
     return loop
 
 
-def simulate(controller: str | type, gains: Gains | None = None, scenario: Scenario | int = 1, *,
+def simulate(controller: str | type[Controller], gains: Gains | None = None, scenario: Scenario | int = 1, *,
              duration: float = 10.0, dt: float = 1e-3, start: str = "home", params: DeltaParams | None = None,
              nominal: DeltaParams | None = None, settings: LoopSettings | None = None, offset=None) -> SimResult:
     """One closed-loop run with dense output, on a loop built once per thread for its settings (`shared_loop`):
@@ -404,7 +401,7 @@ def simulate(controller: str | type, gains: Gains | None = None, scenario: Scena
     Parameters
     ----------
     controller : str or Controller subclass
-        A name of `controllers.CONTROLLERS`, or the class itself.
+        A name of `controllers.CONTROLLERS`, or a Controller subclass (registered or not).
     gains : Gains, optional
         Its gains (the defaults when None).
     scenario : int or Scenario

@@ -14,16 +14,23 @@ from .base import Controller, Gains
 
 @dataclass(frozen=True)
 class CTCGains(Gains):
-    """Not in the paper. Critically damped, Kd = 2 sqrt(Kp): a double pole at -w per joint, with
-    w = sqrt(Kp) = (64, 13, 13) 1/s. From home at rest in scenario 1 the error follows
-    e(t) = (e0 + (e0' + w e0) t) exp(-w t) exactly, with e0 = (0.503, -0.367, -0.696) rad and
-    e0' = -theta_d'(0) = (-0.190, 0.550, -0.758) rad/s. w was read off that formula for the paper's
-    BSMC times (|e1| < 2 mrad to the end after about 0.1 s on joint 1, 0.6 s on joints 2 and 3):
-    13 gives 0.555 and 0.626 s on joints 2 and 3; 0.1 s on joint 1 would need w = 77, but from
-    w = 75 the scenario-4 run diverges (under the 30 N m saturation the coupling terms of Mbar v,
-    sized for joint 1's -300 N m, drive joints 2 and 3 away while joint 1 cannot follow), so
-    w = 64 (0.120 s; scenario 4 still runs with payloads up to 0.6 kg). The closed loop measures
-    0.121, 0.555, 0.626 s, with tau_cmd(0) = (-241, 48, 60) N m."""
+    """Diagonal gains of the outer PD loop; the defaults are not in the paper.
+
+    The defaults are critically damped, Kd = 2 sqrt(Kp), a double pole at -sqrt(Kp) per joint; how
+    sqrt(Kp) = (64, 13, 13) 1/s was chosen is in docs/controllers.md, "Computed torque".
+
+    Parameters
+    ----------
+    kp : tuple of 3 float, optional
+        Proportional gain per joint, 1/s^2 (it acts inside Mbar).
+    kd : tuple of 3 float, optional
+        Derivative gain per joint, 1/s.
+
+    Raises
+    ------
+    GainsError
+        If a diagonal does not have 3 entries or an entry is not positive and finite.
+    """
 
     diagonal: ClassVar[tuple[str, ...]] = ("kp", "kd")
     kp: tuple[float, float, float] = (4096.0, 169.0, 169.0)
@@ -31,6 +38,16 @@ class CTCGains(Gains):
 
 
 class CTC(Controller, register=True):
+    """Computed torque (feedback linearisation with a PD outer loop) on the nominal model.
+
+    Parameters
+    ----------
+    robot : DeltaRobot
+        The controller's nominal model.
+    reference : Reference
+        The joint reference theta_d(t).
+    """
+
     name = "ctc"
     gains_cls = CTCGains
     description = "computed torque (feedback linearisation with a PD outer loop)"
@@ -39,5 +56,19 @@ class CTC(Controller, register=True):
     units = {"kp": "1/s^2", "kd": "1/s"}  # they act inside Mbar: v = theta_d'' - kd e1' - kp e1 in rad/s^2
 
     def torque(self, s, k):
+        """Commanded torque Mbar (theta_d'' - Kd e1' - Kp e1) + Cbar theta' + gbar.
+
+        Parameters
+        ----------
+        s : dict of str to casadi.SX
+            The signals of `Controller.signals`.
+        k : dict of str to casadi.SX
+            The symbolic gains by name (`Gains.symbols`).
+
+        Returns
+        -------
+        casadi.SX
+            tau (3,), N m.
+        """
         v = s["ddtheta_d"] - k["kd"] * s["de1"] - k["kp"] * s["e1"]
         return s["Mbar"] @ v + s["cbar"] + s["gbar"]

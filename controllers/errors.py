@@ -6,5 +6,7 @@ from model.errors import RunError
 
 
 class SimulationError(RunError):
-    """IDAS failed on a closed-loop run, or a sampled-data run diverged; the message names the controller and
-    scenario."""
+    """IDAS failed on a closed-loop run, or a sampled-data run diverged.
+
+    The message names the controller and the scenario; the commands exit with code 1.
+    """

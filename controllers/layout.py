@@ -1,11 +1,13 @@
-"""The integrator's parameter vector, by name.
+"""Flat vectors by name: the integrator's parameter vector, and the loops' state vectors.
 
 Every closed-loop integrator takes one flat parameter vector p (gains, disturbance,
 tuning torque limit, drive and sensing numbers), so that a new gain set or scenario
 is a new p, never a new graph. `ParamLayout` is the only place that knows where
 each named block sits: the graph takes its symbols by name, a run packs its
 numbers by name, and nothing else slices p (the anchor is do-mpc's structured
-parameters, `model.p['name']`).
+parameters, `model.p['name']`). The loops' state vectors (the plant's states, what
+a loop carries, the law's own states) and the sampled loop's output rows are laid
+out the same way, as a `VectorLayout`.
 """
 
 from __future__ import annotations
@@ -36,8 +38,19 @@ SENSING_BLOCKS = (  # what only the sampled-data loop reads (controllers/sampled
 
 
 @dataclass(frozen=True)
-class ParamLayout:
-    """Named blocks of a flat parameter vector, in order: ((name, size), ...)."""
+class VectorLayout:
+    """Named blocks of a flat vector, in order: ((name, size), ...); a block may be empty (size 0).
+
+    Parameters
+    ----------
+    blocks : tuple of (str, int)
+        The blocks' names and sizes, in the order they sit in the vector.
+
+    Raises
+    ------
+    ValueError
+        Two blocks share a name.
+    """
 
     blocks: tuple[tuple[str, int], ...]
 
@@ -45,12 +58,6 @@ class ParamLayout:
         names = [n for n, _ in self.blocks]
         if len(set(names)) != len(names):
             raise ValueError(f"layout: duplicate block names in {names}")
-
-    @classmethod
-    def closed_loop(cls, n_gains: int) -> ParamLayout:
-        """gains, disturbance, tau_limit (the tuning limit of the excess quadrature), drive, sensing."""
-        return cls((("gains", n_gains), ("disturbance", N_PARAMS), ("tau_limit", 3)) + DRIVE_BLOCKS
-                   + SENSING_BLOCKS)
 
     @cached_property
     def _offsets(self) -> dict[str, slice]:
@@ -99,3 +106,52 @@ class ParamLayout:
     def pick(self, parts: Mapping[str, ca.SX], names: tuple[tuple[str, int], ...]) -> dict[str, ca.SX]:
         """The sub-dictionary of symbolic blocks `names` (as listed in DRIVE_BLOCKS, SENSING_BLOCKS)."""
         return {n: parts[n] for n, _ in names}
+
+    def slice(self, name: str) -> slice:
+        """Where block `name` sits in the vector."""
+        return self._offsets[name]
+
+    def split(self, v) -> dict:
+        """The blocks of v by name: slices of a symbolic vector, or views of a numeric array's rows (its first axis),
+        in layout order.
+
+        Raises
+        ------
+        ValueError
+            v does not have exactly `size` entries (rows).
+        """
+        n = v.shape[0] if isinstance(v, np.ndarray) else v.numel()
+        if n != self.size:
+            raise ValueError(f"layout: expected {self.size} entries, got {n}")
+        return {name: v[s] for name, s in self._offsets.items()}
+
+    def join(self, parts: Mapping[str, object]) -> ca.SX:
+        """The symbolic vector of every block by name, in layout order (the inverse of `split`).
+
+        Raises
+        ------
+        KeyError
+            A block is missing, or a name is not a block.
+        ValueError
+            A part's size is not its block's.
+        """
+        missing = [n for n in self.names if n not in parts]
+        extra = sorted(set(parts) - set(self.names))
+        if missing or extra:
+            raise KeyError(f"layout: missing {missing}, unknown {extra}")
+        for name, n in self.blocks:
+            got = parts[name].numel() if hasattr(parts[name], "numel") else np.size(parts[name])
+            if got != n:
+                raise ValueError(f"block {name!r}: expected {n} entries, got {got}")
+        return ca.vertcat(*(parts[n] for n in self.names))
+
+
+@dataclass(frozen=True)
+class ParamLayout(VectorLayout):
+    """The integrator's parameter vector p: named blocks, in order: ((name, size), ...)."""
+
+    @classmethod
+    def closed_loop(cls, n_gains: int) -> ParamLayout:
+        """gains, disturbance, tau_limit (the tuning limit of the excess quadrature), drive, sensing."""
+        return cls((("gains", n_gains), ("disturbance", N_PARAMS), ("tau_limit", 3)) + DRIVE_BLOCKS
+                   + SENSING_BLOCKS)

@@ -23,6 +23,30 @@ def _sat(x: np.ndarray) -> np.ndarray:
 
 
 def v2dot(law: str, e1: np.ndarray, e2: np.ndarray, g: BSMCGains) -> np.ndarray:
+    """The nominal V2' of a BSMC law at given errors (the formulas of the module docstring).
+
+    Parameters
+    ----------
+    law : {"bsmc", "bsmc-lyap"}
+        Eq. (36) or the Lyapunov-consistent variant.
+    e1 : numpy.ndarray
+        Joint error (..., 3), rad.
+    e2 : numpy.ndarray
+        Velocity error (..., 3), rad/s.
+    g : BSMCGains
+        The gains.
+
+    Returns
+    -------
+    numpy.ndarray
+        V2' (...), one value per error point. V2 adds e1 [rad] and S2 [rad/s] terms, as the paper does,
+        so V2' has no single unit.
+
+    Raises
+    ------
+    InputError
+        If `law` is neither of the two.
+    """
     mu, eta, c1, c2 = (np.asarray(getattr(g, n)) for n in ("mu", "eta", "c1", "c2"))
     S2 = mu * e1 + e2
     sliding = np.sum(S2 * eta * _sat(S2 / g.phi), axis=-1)
@@ -36,7 +60,24 @@ def v2dot(law: str, e1: np.ndarray, e2: np.ndarray, g: BSMCGains) -> np.ndarray:
 
 
 def errors_along(res, reference, g: BSMCGains) -> tuple[np.ndarray, np.ndarray]:
-    """e1, e2 on the run's grid: e2 = theta' - alpha1, alpha1 = -c1 e1 + theta_d'."""
+    """The errors of a run on its grid: e1 = theta - theta_d, e2 = theta' - alpha1, alpha1 = -c1 e1 + theta_d'.
+
+    Parameters
+    ----------
+    res : SimResult
+        A closed-loop run with dense output.
+    reference : Reference
+        The reference the run followed.
+    g : BSMCGains
+        The gains (c1 is read).
+
+    Returns
+    -------
+    e1 : numpy.ndarray
+        (N, 3), rad.
+    e2 : numpy.ndarray
+        (N, 3), rad/s.
+    """
     dth_d = np.asarray(reference.joint.map(len(res.t))(res.t)[1]).T
     e1 = res.theta - res.theta_ref
     e2 = res.dtheta - (-np.asarray(g.c1) * e1 + dth_d)

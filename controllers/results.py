@@ -32,7 +32,18 @@ SHOWN_METRICS = {
 
 
 def shown_metrics(df: pd.DataFrame) -> pd.DataFrame:
-    """metrics() with units in the headers and errors in mrad, for printing (files keep SI)."""
+    """The metrics table for printing: units in the headers, errors in mrad (files keep SI).
+
+    Parameters
+    ----------
+    df : pandas.DataFrame
+        A table with the columns of `SimResult.metrics` (missing ones are skipped).
+
+    Returns
+    -------
+    pandas.DataFrame
+        A copy with the columns of `SHOWN_METRICS` scaled and renamed to their printed headers.
+    """
     out = df.copy()
     for col, (_, f) in SHOWN_METRICS.items():
         if col in out and f != 1.0:
@@ -47,16 +58,59 @@ CSV_COLUMNS = [
 
 
 def quadrature_integrand(t, e1, tau, tau_cmd, tau_limit):
-    """The integrands of QUAD_NAMES, in that order (3 each): e1^2, |e1|, t |e1|, tau^2 and the squared
-    excess of |tau_cmd| over the tuning limit. One definition for the continuous and the sampled loop."""
+    """The integrands of `QUAD_NAMES`, one definition for the continuous and the sampled loop.
+
+    Parameters
+    ----------
+    t : casadi.SX
+        Time, s.
+    e1 : casadi.SX
+        Joint error (3,), rad.
+    tau : casadi.SX
+        Applied torque (3,), N m.
+    tau_cmd : casadi.SX
+        Commanded torque (3,), N m.
+    tau_limit : casadi.SX
+        Tuning torque limit (3,), N m.
+
+    Returns
+    -------
+    casadi.SX
+        (15,): e1^2, |e1|, t |e1|, tau^2 and max(|tau_cmd| - tau_limit, 0)^2, 3 entries each, in that order.
+    """
     excess = ca.fmax(ca.fabs(tau_cmd) - tau_limit, 0.0)
     return ca.vertcat(e1**2, ca.fabs(e1), t * ca.fabs(e1), tau**2, excess**2)
 
 
 @dataclass
 class CostResult:
-    """Quadrature costs, each (3,) per joint: ise rad^2 s, iae rad s, itae rad s^2,
-    effort N^2 m^2 s, excess (N m)^2 s over the torque limit; tau0 (3,) N m at t = 0."""
+    """The quadrature costs of one closed-loop run, per joint.
+
+    Parameters
+    ----------
+    meta : dict
+        What ran: controller, scenario and the run's settings.
+    tau0 : numpy.ndarray
+        Commanded torque at t = 0 (3,), N m.
+    ise, iae, itae : numpy.ndarray
+        Integrals of e1^2, |e1| and t |e1| (3,), rad^2 s, rad s and rad s^2.
+    effort : numpy.ndarray
+        Integral of tau^2 (3,), N^2 m^2 s.
+    excess : numpy.ndarray
+        Integral of the squared excess of |tau_cmd| over the tuning limit (3,), N^2 m^2 s.
+    convergence : numpy.ndarray or None, optional
+        Convergence time (3,), s, NaN if never (tracked runs only).
+    rms_late : numpy.ndarray or None, optional
+        RMS of e1 over t >= 1 s (3,), rad (tracked runs only).
+    success : bool, optional
+        What the solver reported.
+    message : str, optional
+        The solver's message.
+    nsteps, nfev : int or None, optional
+        Integrator steps and right-hand-side evaluations (None for the sampled loop).
+    warnings : tuple of str, optional
+        What the solver printed, with IntegratorOptions(warnings=True).
+    """
 
     meta: dict
     tau0: np.ndarray
@@ -76,12 +130,35 @@ class CostResult:
     warnings: tuple[str, ...] = ()  # what the solver printed (collected with IntegratorOptions(warnings=True))
 
     def cost(self, name: str = "ise") -> float:
-        """Scalar tracking cost: sum over joints (docs/conventions.md)."""
+        """Scalar tracking cost: the sum over joints (docs/conventions.md).
+
+        Parameters
+        ----------
+        name : {"ise", "iae", "itae"}, optional
+            Which integral.
+
+        Returns
+        -------
+        float
+            rad^2 s, rad s or rad s^2.
+
+        Raises
+        ------
+        InputError
+            If `name` is none of the three.
+        """
         if name not in ("ise", "iae", "itae"):
             raise InputError(f"cost: unknown {name!r}, expected ise, iae or itae")
         return float(np.sum(getattr(self, name)))
 
     def to_pandas(self) -> pd.DataFrame:
+        """The costs as a table.
+
+        Returns
+        -------
+        pandas.DataFrame
+            One row per joint: controller and scenario (when in `meta`), joint, then the `QUAD_NAMES` columns (SI).
+        """
         df = pd.DataFrame({"joint": [1, 2, 3], **{n: getattr(self, n) for n in QUAD_NAMES}})
         for k, v in self.meta.items():
             df.insert(0, k, v) if k in ("controller", "scenario") else None
@@ -90,8 +167,25 @@ class CostResult:
 
 @dataclass
 class SimResult(CostResult):
-    """Dense output on the grid t (N,) s: theta, theta_ref (N,3) rad; dtheta rad/s;
-    tau, tau_cmd, d (N,3) N m; p, p_ref (N,3) m."""
+    """A closed-loop run with dense output, on top of its `CostResult` fields.
+
+    Parameters
+    ----------
+    t : numpy.ndarray
+        Output grid (N,), s.
+    theta, theta_ref : numpy.ndarray
+        Joint angle and its reference (N, 3), rad.
+    dtheta : numpy.ndarray
+        Joint velocity (N, 3), rad/s.
+    tau, tau_cmd : numpy.ndarray
+        Applied and commanded torque (N, 3), N m.
+    p, p_ref : numpy.ndarray
+        Platform position and its reference (N, 3), m.
+    d : numpy.ndarray
+        Joint-torque disturbance (N, 3), N m.
+    theta_meas : numpy.ndarray or None, optional
+        What the law measured (N, 3), rad (sampled loop only).
+    """
 
     t: np.ndarray = field(default_factory=lambda: np.zeros(0))
     theta: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
@@ -106,10 +200,17 @@ class SimResult(CostResult):
 
     @property
     def err(self) -> np.ndarray:
+        """The tracking error e1 = theta - theta_ref (N, 3), rad."""
         return self.theta - self.theta_ref
 
     def to_pandas(self) -> pd.DataFrame:
-        """The time series with the CSV columns of docs/conventions.md, then tau_cmd1..3."""
+        """The time series as a table (SI units).
+
+        Returns
+        -------
+        pandas.DataFrame
+            The `CSV_COLUMNS` of docs/conventions.md, then tau_cmd1..3 and, for a sampled run, theta_meas1..3.
+        """
         cols: dict[str, np.ndarray] = {"t": self.t}
         blocks = [("theta", self.theta, "{}{}"), ("theta", self.theta_ref, "{}{}_ref"), ("err", self.err, "{}{}"),
                   ("tau", self.tau, "{}{}")]
@@ -131,14 +232,27 @@ class SimResult(CostResult):
         return pd.DataFrame(cols)
 
     def saturation_fraction(self) -> np.ndarray:
-        """(3,) fraction of the grid where |tau_cmd| exceeds the drive's tau_max (0 without one)."""
+        """The fraction of the grid where |tau_cmd| exceeds the drive's tau_max.
+
+        Returns
+        -------
+        numpy.ndarray
+            (3,), in [0, 1]; zeros when the drive has no limit.
+        """
         tmax = self.meta.get("tau_max")
         if tmax is None:
             return np.zeros(3)
         return np.mean(np.abs(self.tau_cmd) > tmax, axis=0)
 
     def metrics(self) -> pd.DataFrame:
-        """Per-joint metrics, one row per joint."""
+        """Per-joint metrics (docs/conventions.md), in SI units except the cart columns (mm).
+
+        Returns
+        -------
+        pandas.DataFrame
+            One row per joint, with the columns of `SHOWN_METRICS` after controller, scenario and joint. The
+            after-1-s columns are NaN for runs shorter than that.
+        """
         e = self.err
         late = self.t >= SETTLE_AFTER - 1e-12
         conv, rms_e = tracking(self.t, e)
@@ -175,8 +289,24 @@ class SimResult(CostResult):
 
 
 def tracking(t: np.ndarray, e: np.ndarray, band: float = CONVERGENCE_BAND) -> tuple[np.ndarray, np.ndarray]:
-    """Per joint of e (N, 3) on the grid t: convergence time (s, NaN: never) and RMS over t >= 1 s
-    (rad, NaN for runs shorter than that). The same numbers in replays and inside tuning trials."""
+    """Convergence time and late RMS per joint; the same numbers in replays and inside tuning trials.
+
+    Parameters
+    ----------
+    t : numpy.ndarray
+        Grid (N,), s.
+    e : numpy.ndarray
+        Joint error (N, n), rad.
+    band : float, optional
+        Convergence band, rad.
+
+    Returns
+    -------
+    conv : numpy.ndarray
+        (n,), s, NaN where the error never stays in the band (see `convergence_time`).
+    rms : numpy.ndarray
+        RMS of e over t >= 1 s (n,), rad; NaN for runs shorter than that.
+    """
     conv = np.array([convergence_time(t, e[:, j], band) for j in range(e.shape[1])])
     late = t >= SETTLE_AFTER - 1e-12
     rms = np.sqrt(np.mean(e[late] ** 2, axis=0)) if late.sum() > 1 else np.full(e.shape[1], np.nan)
@@ -184,8 +314,22 @@ def tracking(t: np.ndarray, e: np.ndarray, band: float = CONVERGENCE_BAND) -> tu
 
 
 def convergence_time(t: np.ndarray, e: np.ndarray, band: float = CONVERGENCE_BAND) -> float:
-    """Earliest time after which |e| stays below band to the end; NaN if it never does (a NaN error
-    counts as outside)."""
+    """The earliest grid time after which |e| stays below `band` to the end of the run.
+
+    Parameters
+    ----------
+    t : numpy.ndarray
+        Grid (N,), s.
+    e : numpy.ndarray
+        Error of one joint (N,), rad; a NaN counts as outside the band.
+    band : float, optional
+        Convergence band, rad.
+
+    Returns
+    -------
+    float
+        s; NaN if the last sample is outside the band.
+    """
     outside = np.flatnonzero(~(np.abs(e) < band))
     if outside.size == 0:
         return float(t[0])

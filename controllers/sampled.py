@@ -8,10 +8,13 @@ is the reduced model with closed-form forward kinematics (the `ode` formulation)
 the plant between samples is not stiff, so RK4 at h <= 1 ms is accurate
 (tests: a 20 kHz run approaches the continuous loop within 1e-4 rad).
 
-State carried from sample to sample: plant x = [theta, theta'], 15 quadratures,
-the previous measurement, the filtered velocity, the previous command, and the
-law's own states xc (none for a static law). xc is updated once per sample by an
-explicit Euler step, xc_{k+1} = xc_k + Ts xc'(t_k, measurement_k, xc_k): the
+The law, the reference, the robots and the parameter vector are those of the
+`LoopGraph` (controllers/graph.py) that the continuous loop of the same settings
+builds on. State carried from sample to sample (`SampledLoop.states`, by name):
+plant x = [theta, theta'], the 15 quadratures, the previous measurement, the
+filtered velocity, the previous command, and the law's own states xc (none for a
+static law). xc is updated once per sample by an explicit Euler step,
+xc_{k+1} = xc_k + Ts xc'(t_k, measurement_k, xc_k): the
 derivative is computed from the sample's measurement, as the law's command is,
 and held over the sample, so the step integrates that held derivative exactly
 (what a digital controller computes); with a one-sample delay xc is still
@@ -26,82 +29,108 @@ import casadi as ca
 import numpy as np
 
 from model.dae import ReducedODE, compiled
-from model.disturbances import disturbance
 from model.errors import InputError
 from model.scenarios import RK4_MAX_STEP, Scenario
 
-from .drive import applied, friction
 from .errors import SimulationError
-from .layout import DRIVE_BLOCKS, SENSING_BLOCKS
-from .results import CONVERGENCE_BAND, QUAD_NAMES, CostResult, SimResult, quadrature_integrand, tracking
+from .graph import LoopGraph
+from .layout import VectorLayout
+from .results import CONVERGENCE_BAND, QUAD_NAMES, CostResult, SimResult, tracking
 
 H_MAX = RK4_MAX_STEP  # s, the largest RK4 substep
-N_Y = 1 + 3 * 9  # outputs per substep: t, theta, dtheta, theta_ref, tau, tau_cmd, p, p_ref, d, theta_meas
+N_QUAD = 3 * len(QUAD_NAMES)
+# what a sample carries besides the plant's states and the law's own (LoopGraph.state_layout)
+CARRIED = (
+    ("quad", N_QUAD),  # the quadratures, integrated with the plant by RK4
+    ("theta_meas", 3),  # rad, the previous sample's measurement
+    ("v_filtered", 3),  # rad/s, the filtered difference velocity
+    ("tau_cmd", 3),  # N m, the previous sample's command (held over this one with a delay)
+)
+# one output row per substep
+ROWS = VectorLayout((("t", 1), ("theta", 3), ("dtheta", 3), ("theta_ref", 3), ("tau", 3), ("tau_cmd", 3),
+                     ("p", 3), ("p_ref", 3), ("d", 3), ("theta_meas", 3)))
+N_Y = ROWS.size  # outputs per substep
 
 
 class SampledLoop:
-    """Built from a ClosedLoop (its law, reference and parameter layout) for one rate and horizon."""
+    """The sampled-data loop of a LoopGraph (its law, reference and parameter layout) for one rate and horizon.
 
-    def __init__(self, loop, rate: float, duration: float) -> None:
+    Parameters
+    ----------
+    graph : LoopGraph
+        The controller's graph, shared with the continuous loop of the same settings (`ClosedLoop.graph`).
+    rate : float
+        Hz, the law's sample rate.
+    duration : float
+        s, a whole number of samples.
+
+    Raises
+    ------
+    InputError
+        A rate that is not positive and finite, or a duration that is not a whole number of samples.
+    """
+
+    def __init__(self, graph: LoopGraph, rate: float, duration: float) -> None:
         if not (math.isfinite(rate) and rate > 0):
             raise InputError(f"sample_rate: expected a positive rate in Hz, got {rate!r}")
-        self.loop, self.rate, self.duration = loop, rate, duration
+        self.graph, self.rate, self.duration = graph, rate, duration
         self.Ts = 1.0 / rate
         self.N = int(round(duration * rate))
         if abs(self.N * self.Ts - duration) > 1e-9 * max(1.0, duration):
             raise InputError(f"duration: {duration} s is not a whole number of samples at {rate:g} Hz")
         self.M = max(1, math.ceil(self.Ts / H_MAX - 1e-9))
         self.h = self.Ts / self.M
-        plant = ReducedODE(loop.plant)
-        layout, sym, p = loop.layout, loop.symbols, loop.p_sym  # the closed loop's parameters, same layout
-        k, q, lim = sym["gains"], sym["disturbance"], sym["tau_limit"]
-        dv = layout.pick(sym, DRIVE_BLOCKS)
-        delay, qstep, use_diff, alpha = (sym[n] for n, _ in SENSING_BLOCKS)
-        n_xc = loop.law.n_state
-        X = ca.SX.sym("X", 6 + 15 + 9 + n_xc)
+        plant = self.form = ReducedODE(graph.plant)
+        self.states = S = graph.state_layout(plant.nx, CARRIED)  # the sample's state X
+        rk4 = VectorLayout((("plant", plant.nx), ("quad", N_QUAD)))  # what RK4 integrates between samples
+        p, sensing = graph.p, graph.sensing
+        delay, qstep, use_diff, alpha = (sensing[n] for n in ("delay", "quant_step", "difference_velocity",
+                                                              "filter_alpha"))
+        X = ca.SX.sym("X", S.size)
         U = ca.SX.sym("U", 4)  # t_k, noise (3) rad
-        x, Q = X[0:6], X[6:21]
-        th_prev, v_prev, tau_prev = X[21:24], X[24:27], X[27:30]
-        xc = X[30 : 30 + n_xc]
+        now = S.split(X)
         t_k, noise = U[0], U[1:4]
 
-        theta, dtheta = x[0:3], x[3:6]
+        theta, dtheta = plant.joints(now["plant"])
         raw = theta + noise
         th_meas = ca.if_else(qstep > 0, qstep * ca.floor(raw / ca.fmax(qstep, 1e-300) + 0.5), raw)
-        v_diff = (1 - alpha) * v_prev + alpha * (th_meas - th_prev) / self.Ts
+        v_diff = (1 - alpha) * now["v_filtered"] + alpha * (th_meas - now["theta_meas"]) / self.Ts
         v_used = ca.if_else(use_diff > 0, v_diff, dtheta)
-        tau_now, xc_dot = loop.law.dynamics(t_k, th_meas, v_used, xc, k)
-        tau_cmd = ca.if_else(delay > 0, tau_prev, tau_now)  # what the drive holds over this sample
+        tau_now, xc_dot = graph.command(t_k, th_meas, v_used, now["xc"])
+        tau_cmd = ca.if_else(delay > 0, now["tau_cmd"], tau_now)  # what the drive holds over this sample
 
-        ref = loop.reference
+        ref = graph.reference
 
-        def rhs(t, xs):
-            th, dth = xs[0:3], xs[3:6]
-            tau = applied(tau_cmd, dth, dv)
-            xdot = plant.dae(xs, ca.SX(0, 1), tau - friction(dth, dv), disturbance(t, q), dv["phys"])[0]
-            e1 = th - ref.joint(t)[0]
-            qdot = quadrature_integrand(t, e1, tau, tau_cmd, lim)
-            return ca.vertcat(xdot, qdot)
+        def rhs(t, zs):
+            parts = rk4.split(zs)
+            th, dth = plant.joints(parts["plant"])
+            tau, _, xdot, _ = graph.plant_dynamics(plant, t, parts["plant"], ca.SX(0, 1), dth, tau_cmd)
+            qdot = graph.costs(t, th, tau, tau_cmd)[1]
+            return rk4.join({"plant": xdot, "quad": qdot})
 
         def row(t, th, dth):
             """One output row: what the plant and the drive do at t with the held command."""
-            return ca.vertcat(t, th, dth, ref.joint(t)[0], applied(tau_cmd, dth, dv), tau_cmd,
-                              loop.plant.fk(th), ref.cartesian(t)[0], disturbance(t, q), th_meas)
+            return ROWS.join({
+                "t": t, "theta": th, "dtheta": dth, "theta_ref": ref.joint(t)[0],
+                "tau": graph.applied(tau_cmd, dth), "tau_cmd": tau_cmd, "p": graph.plant.fk(th),
+                "p_ref": ref.cartesian(t)[0], "d": graph.disturbance(t), "theta_meas": th_meas,
+            })
 
-        z = ca.vertcat(x, Q)
+        z = rk4.join({"plant": now["plant"], "quad": now["quad"]})
         ys = []
         for j in range(self.M):
             t = t_k + j * self.h
-            ys.append(row(t, z[0:3], z[3:6]))
+            ys.append(row(t, *plant.joints(rk4.split(z)["plant"])))
             k1 = rhs(t, z)
             k2 = rhs(t + self.h / 2, z + self.h / 2 * k1)
             k3 = rhs(t + self.h / 2, z + self.h / 2 * k2)
             k4 = rhs(t + self.h, z + self.h * k3)
             z = z + self.h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-        X_next = ca.vertcat(z, th_meas, v_diff, tau_now, xc + self.Ts * xc_dot)
+        X_next = S.join({**rk4.split(z), "theta_meas": th_meas, "v_filtered": v_diff, "tau_cmd": tau_now,
+                         "xc": now["xc"] + self.Ts * xc_dot})
         step = ca.Function("sample_step", [X, U, p], [X_next, ca.vertcat(*ys), tau_now], ["X", "U", "P"],
                            ["X_next", "Y", "tau_now"])
-        self.step = compiled(step, loop.options)
+        self.step = compiled(step, graph.options)
         self.sim = self.step.mapaccum("sampled_sim", self.N, [0], [0])
         # the row at t = T: the first row of a sample that starts there (the held command, with or without delay)
         self.final = ca.Function("final_outputs", [X, U, p], [row(t_k, theta, dtheta)])
@@ -113,22 +142,38 @@ class SampledLoop:
             return np.zeros((self.N + 1, 3))
         return d.noise_sigma * np.random.default_rng(d.noise_seed).standard_normal((self.N + 1, 3))
 
+    def initial_state(self, start: str, offset=None) -> np.ndarray:
+        """X0: the start pose at rest or on the reference, no quadrature yet, the first measurement taken as the
+        previous one (and theta'0 as the filtered velocity), no command yet, the law's xc(0)."""
+        theta0, dtheta0 = self.graph.start_pose(start, offset)
+        return self.states.pack({"plant": self.form.initial(theta0, dtheta0)[0], "quad": 0.0, "theta_meas": theta0,
+                                 "v_filtered": dtheta0, "tau_cmd": 0.0, "xc": self.graph.law.initial_xc()})
+
     def run(self, gains, scenario: Scenario, start: str = "home", dt: float | None = None, tau_limit=None,
             offset=None, track: bool = False, band: float = CONVERGENCE_BAND) -> SimResult | CostResult:
-        loop = self.loop
-        P = loop.parameters(gains, scenario, tau_limit)
-        theta0, dtheta0 = loop.start_pose(start, offset)
-        X0 = np.concatenate([theta0, dtheta0, np.zeros(15), theta0, dtheta0, np.zeros(3), loop.law.initial_xc()])
+        """One run from `start` (see `ClosedLoop.run`): costs only when dt is None (with track, also the convergence
+        time and late RMS from every substep), else the outputs every dt (a multiple of the substep `h`).
+
+        Raises
+        ------
+        SimulationError
+            The run diverged (a non-finite state).
+        InputError
+            dt is not a multiple of the substep.
+        """
+        graph = self.graph
+        P = graph.parameters(gains, scenario, tau_limit)
+        X0 = self.initial_state(start, offset)
         noise = self.noise(scenario)
         U = np.vstack([np.arange(self.N) * self.Ts, noise[: self.N].T])
         Xs, Ys, tau_now = self.sim(X0, U, P)
         Xs, Ys = np.asarray(Xs), np.asarray(Ys)
         if not np.all(np.isfinite(Xs[:, -1])):
-            raise SimulationError(f"{loop.controller} in scenario {scenario.number} from {start}: the sampled-data "
+            raise SimulationError(f"{graph.name} in scenario {scenario.number} from {start}: the sampled-data "
                                   "run diverged (non-finite state)")
-        q_end = Xs[6:21, -1]
+        q_end = self.states.split(Xs[:, -1])["quad"]
         tau0 = np.asarray(tau_now)[:, 0]
-        meta = loop.meta(scenario, start, self.duration)
+        meta = graph.meta(scenario, start, self.duration)
         quads = {name: q_end[3 * i : 3 * i + 3] for i, name in enumerate(QUAD_NAMES)}
         quads["message"] = f"{self.N} samples of {self.M} fixed RK4 substeps"
         if dt is None and not track:
@@ -137,13 +182,12 @@ class SampledLoop:
         last = np.asarray(self.final(Xs[:, -1], np.r_[self.N * self.Ts, noise[self.N]], P)).ravel()
         Y = np.hstack([Y, last[:, None]])
         if dt is None:  # tracked: on every substep (h <= 1 ms), from the rows the run made anyway
-            conv, rms = tracking(Y[0], (Y[1:4] - Y[7:10]).T, band)
+            rows = ROWS.split(Y)
+            conv, rms = tracking(rows["t"][0], (rows["theta"] - rows["theta_ref"]).T, band)
             return CostResult(meta=meta, tau0=tau0, **quads, convergence=conv, rms_late=rms)
         stride = dt / self.h
         if abs(stride - round(stride)) > 1e-6 or round(stride) < 1:
             raise InputError(f"--dt: {dt} s must be a multiple of the sampled loop's step {self.h:g} s")
-        Y = Y[:, :: int(round(stride))]
-        parts = [Y[1 + 3 * i : 4 + 3 * i].T for i in range(9)]
-        return SimResult(meta=meta, tau0=tau0, **quads, t=Y[0], theta=parts[0], dtheta=parts[1], theta_ref=parts[2],
-                         tau=parts[3], tau_cmd=parts[4], p=parts[5], p_ref=parts[6], d=parts[7], theta_meas=parts[8])
-
+        rows = {name: v.T for name, v in ROWS.split(Y[:, :: int(round(stride))]).items()}  # (n, 3) each
+        rows["t"] = rows["t"][:, 0]
+        return SimResult(meta=meta, tau0=tau0, **quads, **rows)

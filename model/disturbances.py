@@ -25,14 +25,40 @@ N_PARAMS = OFF + 3 * 3 * N_MODES
 
 
 def paper_disturbance(t: ca.SX, phase=(0.0, 0.0, 0.0)) -> ca.SX:
-    """The project's reconstruction of the paper's Fig. 4 (docs/conventions.md), N m."""
+    """The project's reconstruction of the paper's Fig. 4 (docs/conventions.md).
+
+    Parameters
+    ----------
+    t : casadi.SX
+        Time, s.
+    phase : sequence of 3, optional
+        Phase shifts of the three sinusoids, rad.
+
+    Returns
+    -------
+    casadi.SX
+        d (3,), N m.
+    """
     step = ca.if_else(t >= 2.0, 1.0, 0.0)
     return ca.vertcat(0.2 * ca.sin(5 * t + phase[0]) + 0.1 * step, 0.15 * ca.cos(3 * t + phase[1]),
                       0.1 * ca.sin(7 * t + 1 + phase[2]))
 
 
 def disturbance_expr(t: ca.SX, q: ca.SX) -> ca.SX:
-    """d(t) (3,) N m for the parameter vector q (N_PARAMS,) laid out as DisturbanceSpec.vector()."""
+    """The parametric disturbance d(t) of the module docstring.
+
+    Parameters
+    ----------
+    t : casadi.SX
+        Time, s.
+    q : casadi.SX
+        Parameters (N_PARAMS,), laid out as `DisturbanceSpec.vector`.
+
+    Returns
+    -------
+    casadi.SX
+        d (3,), N m.
+    """
     n = 3 * N_MODES
     amp = ca.reshape(q[OFF : OFF + n], 3, N_MODES)
     w = ca.reshape(q[OFF + n : OFF + 2 * n], 3, N_MODES)
@@ -46,8 +72,24 @@ DISTURBANCE_KINDS = ("none", "paper", "random")
 
 @dataclass(frozen=True)
 class DisturbanceSpec:
-    """kind: none | paper | random; scale multiplies the amplitude; seed draws the random one;
-    phase (3,) rad shifts the paper profile's sinusoids."""
+    """Which disturbance a run gets, as the numbers of `disturbance_expr`.
+
+    Parameters
+    ----------
+    kind : {"none", "paper", "random"}, optional
+        The profile.
+    scale : float, optional
+        Factor on the amplitude, >= 0.
+    seed : int, optional
+        Seed of the random profile.
+    phase : tuple of 3 float, optional
+        Shifts of the paper profile's sinusoids, rad.
+
+    Raises
+    ------
+    InputError
+        If the kind is unknown or the scale is negative or not finite.
+    """
 
     kind: str = "none"
     scale: float = 1.0
@@ -61,6 +103,14 @@ class DisturbanceSpec:
             raise InputError(f"disturbance scale: expected a finite number >= 0, got {self.scale!r}")
 
     def vector(self) -> np.ndarray:
+        """The parameter vector q of `disturbance_expr`.
+
+        Returns
+        -------
+        numpy.ndarray
+            (N_PARAMS,): scale, phase (3,) rad, then the random modes' amplitudes N m, frequencies rad/s and
+            phases rad (3 x N_MODES each, column-major); zeros for kind none.
+        """
         q = np.zeros(N_PARAMS)
         n = 3 * N_MODES
         if self.kind == "paper":

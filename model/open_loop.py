@@ -14,7 +14,19 @@ from .robot import SINGULAR_COND
 
 
 class SingularPoseError(RuntimeError):
-    """The run reached a pose where Phi_P is (nearly) singular; names time and pose."""
+    """The run reached a pose where Phi_P is (nearly) singular.
+
+    Parameters
+    ----------
+    t : float
+        Time, s.
+    theta : numpy.ndarray
+        Joint angles (3,), rad.
+    p : numpy.ndarray
+        Platform position (3,), m.
+    measure : float
+        cond(Phi_P) there, above `SINGULAR_COND`.
+    """
 
     def __init__(self, t: float, theta: np.ndarray, p: np.ndarray, measure: float) -> None:
         self.t, self.theta, self.p, self.measure = float(t), np.asarray(theta), np.asarray(p), float(measure)
@@ -27,12 +39,26 @@ class SingularPoseError(RuntimeError):
 
 
 class IntegrationError(RuntimeError):
-    """IDAS failed; names the interval."""
+    """IDAS failed on an open-loop run; the message names the interval."""
 
 
 @dataclass
 class OpenLoopResult:
-    """Named arrays on the output grid: t (N,) s, theta/dtheta (N,3) rad, rad/s, p/dp (N,3) m, m/s."""
+    """An open-loop run on its output grid.
+
+    Parameters
+    ----------
+    t : numpy.ndarray
+        Grid (N,), s.
+    theta, dtheta : numpy.ndarray
+        Joint angles and velocities (N, 3), rad and rad/s.
+    p, dp : numpy.ndarray
+        Platform position and velocity (N, 3), m and m/s.
+    constraint : numpy.ndarray
+        The constraint f(theta, p) (N, 3), m^2: its size measures drift.
+    measure : numpy.ndarray
+        cond(Phi_P) (N,).
+    """
 
     t: np.ndarray
     theta: np.ndarray
@@ -43,6 +69,13 @@ class OpenLoopResult:
     measure: np.ndarray  # (N,) cond(Phi_P)
 
     def to_pandas(self) -> pd.DataFrame:
+        """The run as a table.
+
+        Returns
+        -------
+        pandas.DataFrame
+            t, theta1..3, dtheta1..3, p1..3, dp1..3, constraint1..3 and cond_phi_p, SI units.
+        """
         cols = {"t": self.t}
         for name in ("theta", "dtheta", "p", "dp", "constraint"):
             arr = getattr(self, name)
@@ -64,11 +97,43 @@ def simulate_open_loop(
     chunk: int = 20,
     watch: bool = True,
 ) -> OpenLoopResult:
-    """Integrate from rest-consistent initial values on the grid 0:dt:duration.
+    """Integrate one formulation from consistent initial values on the grid 0:dt:duration.
 
-    tau, d: CasADi Functions t -> (3,) N m (zero if None). The grid is integrated
-    in chunks of `chunk` intervals so that the singularity measure is checked as
-    the run goes and the run stops with SingularPoseError instead of an IDAS trace.
+    The grid is integrated in chunks of `chunk` intervals so that the singularity measure is
+    checked as the run goes and the run stops with SingularPoseError instead of an IDAS trace.
+
+    Parameters
+    ----------
+    form : Formulation
+        The plant model (model/dae.py).
+    theta0, dtheta0 : numpy.ndarray
+        Initial joint angles (3,), rad, and velocities (3,), rad/s.
+    duration : float
+        s.
+    dt : float, optional
+        Output step, s.
+    tau, d : casadi.Function or None, optional
+        t -> (3,) N m, joint torque and disturbance; None: zero.
+    options : IntegratorOptions or None, optional
+        None: the defaults without JIT.
+    chunk : int, optional
+        Output intervals per integrator call.
+    watch : bool, optional
+        Check cond(Phi_P) at every output point.
+
+    Returns
+    -------
+    OpenLoopResult
+
+    Raises
+    ------
+    InputError
+        If duration or dt is not valid (`check_horizon`).
+    SingularPoseError
+        If cond(Phi_P) exceeds `SINGULAR_COND` at an output point (each one with `watch`; the last one
+        reached when IDAS fails).
+    IntegrationError
+        If IDAS fails elsewhere.
     """
     check_horizon(duration, dt)
     options = options or IntegratorOptions(jit=False)  # one-off runs: compiling would not pay

@@ -23,10 +23,39 @@ class ParamsError(InputError):
 
 @dataclass(frozen=True)
 class DeltaParams:
-    """Paper values; `I_ly` defaults to a uniform rod about its end, m1 L1^2 / 3.
+    """Physical parameters of the robot, the paper's values by default (docs/model.md, "Parameters").
 
     The forearm pair mass m2 is lumped as m_b = m2 / 2 at B_i (into the arm
     inertia) and at E_i (into the platform), as in the paper.
+
+    Parameters
+    ----------
+    g : float, optional
+        Gravity, m/s^2.
+    m1 : float, optional
+        Upper arm mass, kg (centre of mass at L1/2).
+    m2 : float, optional
+        Forearm pair mass, kg.
+    mp : float, optional
+        Platform mass, kg.
+    R : float, optional
+        Base radius, m.
+    r : float, optional
+        Platform radius, m.
+    L1 : float, optional
+        Upper arm length, m.
+    L2 : float, optional
+        Forearm length, m.
+    I_ly : float or None, optional
+        Arm inertia about its hinge, kg m^2; None: a uniform rod about its end, m1 L1^2 / 3 (not in the paper).
+    m_load : float, optional
+        Payload on the platform, kg.
+
+    Raises
+    ------
+    ParamsError
+        If a value is not a finite number, a length or mass is not positive, m_load < 0, R <= r, or
+        L2 <= R - r (the robot cannot be assembled).
     """
 
     g: float = 9.81  # m/s^2
@@ -90,10 +119,35 @@ class DeltaParams:
         return self.g * self.L1 * (0.5 * self.m1 + self.m_b)
 
     def to_dict(self) -> dict[str, float]:
+        """The parameters as a plain mapping.
+
+        Returns
+        -------
+        dict of str to float
+            Field name -> value in SI units, I_ly resolved.
+        """
         return {f.name: float(getattr(self, f.name)) for f in fields(self)}
 
     @classmethod
     def from_dict(cls, data: Any, source: str = "parameters") -> DeltaParams:
+        """Parameters from a mapping of field names to numbers; missing fields keep their defaults.
+
+        Parameters
+        ----------
+        data : dict or None
+            Field name -> value in SI units; None: all defaults.
+        source : str, optional
+            What the data came from, for the messages.
+
+        Returns
+        -------
+        DeltaParams
+
+        Raises
+        ------
+        ParamsError
+            If `data` is not a mapping, names an unknown field, or holds a value the constructor refuses.
+        """
         if data is None:
             data = {}
         if not isinstance(data, dict):
@@ -106,17 +160,74 @@ class DeltaParams:
 
     @classmethod
     def from_yaml(cls, path: str | os.PathLike[str]) -> DeltaParams:
+        """Parameters from a YAML file of field names to numbers (see `from_dict`).
+
+        Parameters
+        ----------
+        path : str or os.PathLike
+            The file.
+
+        Returns
+        -------
+        DeltaParams
+
+        Raises
+        ------
+        ParamsError
+            If the file cannot be read, is not valid YAML, or its content is refused by `from_dict`.
+        """
         return cls.from_dict(read_yaml(path, ParamsError), source=str(path))
 
     def to_yaml(self, path: str | os.PathLike[str]) -> None:
+        """Write `to_dict` as YAML, atomically (no half-written file).
+
+        Parameters
+        ----------
+        path : str or os.PathLike
+            The file; its folder is created if missing.
+        """
         write_text_atomic(Path(path), yaml.safe_dump(self.to_dict(), sort_keys=False))
 
     def replace(self, **changes: float) -> DeltaParams:
+        """A copy with some fields changed.
+
+        Parameters
+        ----------
+        **changes : float
+            Field name -> new value.
+
+        Returns
+        -------
+        DeltaParams
+
+        Raises
+        ------
+        ParamsError
+            If a new value is refused by the constructor.
+        """
         return dataclasses.replace(self, **changes)
 
 
 def read_yaml(path: str | os.PathLike[str], error: type[ValueError]) -> Any:
-    """The parsed file, or `error` with a one-line message naming the file."""
+    """Parse a YAML file.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        The file.
+    error : type of ValueError
+        The exception to raise on failure.
+
+    Returns
+    -------
+    object
+        The parsed content (None for an empty file).
+
+    Raises
+    ------
+    ValueError
+        `error`, with a one-line message naming the file, if it cannot be read or is not valid YAML.
+    """
     path = Path(path)
     try:
         return yaml.safe_load(path.read_text())
@@ -127,14 +238,33 @@ def read_yaml(path: str | os.PathLike[str], error: type[ValueError]) -> Any:
 
 
 def new_file_mode() -> int:
-    """The mode a plain open() would give a new file under the current umask (0644 under 022)."""
+    """The mode a plain open() would give a new file under the current umask.
+
+    Returns
+    -------
+    int
+        0o666 without the umask's bits (0o644 under 022).
+    """
     mask = os.umask(0)  # the only portable way to read it
     os.umask(mask)
     return 0o666 & ~mask
 
 
 def write_text_atomic(path: Path, text: str) -> None:
-    """Write via a temporary file in the same folder, then rename: no half-written file."""
+    """Write a text file via a temporary file in the same folder, then rename: no half-written file.
+
+    Parameters
+    ----------
+    path : pathlib.Path
+        The file; its folder is created if missing. It gets the mode a plain open() would give it.
+    text : str
+        The content.
+
+    Raises
+    ------
+    OSError
+        If the folder or the file cannot be written; the temporary file is removed.
+    """
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:

@@ -16,8 +16,7 @@ import numpy as np
 from .errors import InputError
 from .params import ALPHA, DeltaParams
 
-# cond(Phi_P) above this marks a singular pose (docs/model.md: the free fall
-# from home passes 6e3 at about 0.64 s, where Phi_P is nearly rank deficient).
+# cond(Phi_P) above this marks a singular pose (docs/model.md, "The singular pose")
 SINGULAR_COND = 5.0e3
 
 
@@ -28,17 +27,32 @@ class UnreachableError(InputError):
 
 
 class DeltaRobot:
-    """CasADi model of one Delta robot.
+    """CasADi model of one Delta robot: kinematics and reduced dynamics as SX Functions.
 
-    Functions (all SX, shapes in brackets):
-      constraint(theta[3], p[3]) -> f[3]            eq. (2), m^2
-      phi_a(theta, p) -> [3x3], phi_p(theta, p) -> [3x3]   df/dtheta, df/dp by AD
-      ik(p) -> theta[3], disc[3]                    closed form, stable branch; disc < 0: unreachable
-      fk(theta) -> p[3]                             closed-form three-sphere intersection, lower root
-      reduced(theta, dtheta, p) -> Mbar[3x3], cbar[3], gbar[3], J[3x3]
-          Mbar theta'' + cbar + gbar + d = tau, with p' = J theta' and cbar = Cbar theta'
-      reduced_phys(theta, dtheta, p, phys[3]) -> the same with the masses as inputs (phys_vector())
-      energy(theta, dtheta, p, dp) -> E              J
+    Units: theta rad, dtheta rad/s, p m, dp m/s, torques N m.
+
+    Parameters
+    ----------
+    params : DeltaParams or None, optional
+        The physical parameters; None: the paper's.
+
+    Attributes
+    ----------
+    constraint : casadi.Function
+        (theta[3], p[3]) -> f[3], the closure constraint of eq. (2), m^2.
+    phi_a, phi_p : casadi.Function
+        (theta, p) -> [3x3], df/dtheta (m^2/rad) and df/dp (m), by AD.
+    ik : casadi.Function
+        p[3] -> theta[3], disc[3]: closed form on the working branch; disc < 0 means unreachable.
+    fk : casadi.Function
+        theta[3] -> p[3]: the closed-form three-sphere intersection, the root below the base.
+    reduced : casadi.Function
+        (theta, dtheta, p) -> Mbar[3x3] kg m^2, cbar[3] N m, gbar[3] N m, J[3x3] m/rad, with
+        Mbar theta'' + cbar + gbar + d = tau, p' = J theta' and cbar = Cbar theta'.
+    reduced_phys : casadi.Function
+        (theta, dtheta, p, phys[3]) -> the same, with the masses as inputs (see `phys_vector`).
+    energy : casadi.Function
+        (theta, dtheta, p, dp) -> E, J.
     """
 
     def __init__(self, params: DeltaParams | None = None) -> None:
@@ -95,8 +109,20 @@ class DeltaRobot:
 
     def phys_vector(self, m_load: float | None = None, m1: float = 1.0, m_b: float = 1.0,
                     I_ly: float = 1.0) -> np.ndarray:
-        """[arm inertia, platform mass, arm gravity] of these parameters, with an optional
-        payload (kg, replaces params.m_load) and mismatch factors on m1, m_b and I_ly."""
+        """The mass input of `reduced_phys` for these parameters, a payload and mass mismatch factors.
+
+        Parameters
+        ----------
+        m_load : float or None, optional
+            Payload, kg; replaces params.m_load (None: keep it).
+        m1, m_b, I_ly : float, optional
+            Factors on the upper arm mass, the lumped forearm mass and the arm inertia (1: nominal).
+
+        Returns
+        -------
+        numpy.ndarray
+            (3,): arm inertia kg m^2, platform mass kg, arm gravity amplitude N m.
+        """
         P = self.params
         mb = P.m_b * m_b
         load = P.m_load if m_load is None else m_load
@@ -168,7 +194,23 @@ class DeltaRobot:
 
     # ------------------------------------------------------------------ numpy
     def inverse_kinematics(self, p: np.ndarray) -> np.ndarray:
-        """theta: (3,) rad for platform p: (3,) m; raises UnreachableError off the workspace."""
+        """Joint angles on the working branch for a platform position.
+
+        Parameters
+        ----------
+        p : array_like
+            Platform position (3,), m.
+
+        Returns
+        -------
+        numpy.ndarray
+            theta (3,), rad, each in (-pi/2, pi/2).
+
+        Raises
+        ------
+        UnreachableError
+            If p is not below the base, out of a forearm's reach, or off the working branch |theta| < pi/2.
+        """
         p = np.asarray(p, dtype=float).reshape(3)
         th, disc = self.ik(p)
         disc = np.asarray(disc).ravel()
@@ -187,7 +229,20 @@ class DeltaRobot:
         return th
 
     def forward_kinematics(self, theta: np.ndarray, polish: bool = True) -> np.ndarray:
-        """p: (3,) m below the base for theta: (3,) rad; Newton-polished to machine precision."""
+        """Platform position for joint angles: the root below the base.
+
+        Parameters
+        ----------
+        theta : array_like
+            Joint angles (3,), rad.
+        polish : bool, optional
+            Refine the closed form by up to three Newton steps on the constraint (to machine precision).
+
+        Returns
+        -------
+        numpy.ndarray
+            p (3,), m.
+        """
         theta = np.asarray(theta, dtype=float).reshape(3)
         p = np.asarray(self.fk(theta)).ravel()
         if polish:
@@ -199,5 +254,18 @@ class DeltaRobot:
         return p
 
     def singularity_measure(self, theta: np.ndarray, p: np.ndarray) -> float:
-        """cond(Phi_P), dimensionless; above SINGULAR_COND the pose counts as singular."""
+        """The condition number of Phi_P; above `SINGULAR_COND` the pose counts as singular.
+
+        Parameters
+        ----------
+        theta : array_like
+            Joint angles (3,), rad.
+        p : array_like
+            Platform position (3,), m.
+
+        Returns
+        -------
+        float
+            cond(Phi_P), dimensionless.
+        """
         return float(np.linalg.cond(np.asarray(self.phi_p(np.asarray(theta).ravel(), np.asarray(p).ravel()))))

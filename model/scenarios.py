@@ -22,18 +22,32 @@ VELOCITY_SOURCES = ("plant", "difference")
 
 @dataclass(frozen=True)
 class LoopSettings:
-    """What shapes the closed-loop graph. Changing a field builds another loop; everything that can
-    change from run to run is a number in `Drive` or the disturbance instead (the split of do-mpc's
-    settings against its run-time parameters).
+    """What shapes the closed-loop graph.
 
-    - formulation: the plant model of a continuous loop, reduced | lagrange | ode; None: the
-      command's default. A sampled loop always runs the ode plant with fixed RK4 substeps of at most
-      1 ms (label `ode+rk4`): only None or ode are accepted there.
-    - trajectory: the reference path (model/trajectories.py).
-    - sample_rate: Hz, sampled-data control (measure, control, zero-order hold; the law at this rate);
-      None: continuous control.
-    - soft_start: s, a quintic approach from home at rest to the path's start before the path; None: none.
-    - options: integrator tolerances and JIT; None: the closed loop's defaults.
+    Changing a field builds another loop; everything that can change from run to run is a number in
+    `Drive` or the disturbance instead (the split of do-mpc's settings against its run-time parameters).
+
+    Parameters
+    ----------
+    formulation : {"reduced", "lagrange", "ode"} or None, optional
+        The plant model of a continuous loop; None: the command's default. A sampled loop always runs
+        the ode plant with fixed RK4 substeps of at most `RK4_MAX_STEP` (label `ode+rk4`): only None or
+        ode are accepted there.
+    trajectory : str, optional
+        The reference path (model/trajectories.py).
+    sample_rate : float or None, optional
+        Hz, sampled-data control (measure, control, zero-order hold; the law at this rate); None:
+        continuous control.
+    soft_start : float or None, optional
+        s, a quintic approach from home at rest to the path's start before the path; None: none.
+    options : IntegratorOptions or None, optional
+        Integrator tolerances and JIT; None: the closed loop's defaults.
+
+    Raises
+    ------
+    InputError
+        If the formulation or trajectory is unknown, sample_rate or soft_start is not a positive
+        number, or a sampled loop asks for another formulation than ode.
     """
 
     formulation: str | None = None
@@ -57,10 +71,21 @@ class LoopSettings:
 
     @property
     def sampled(self) -> bool:
+        """True for sampled-data control (a sample rate is set)."""
         return self.sample_rate is not None
 
     def resolved(self, default_formulation: str = "reduced") -> LoopSettings:
-        """With the formulation filled in (ode for a sampled loop)."""
+        """These settings with the formulation filled in.
+
+        Parameters
+        ----------
+        default_formulation : str, optional
+            The formulation of a continuous loop that sets none (a sampled loop gets ode).
+
+        Returns
+        -------
+        LoopSettings
+        """
         if self.formulation is not None:
             return self
         return dataclasses.replace(self, formulation="ode" if self.sampled else default_formulation)
@@ -74,6 +99,22 @@ class LoopSettings:
         return f"ode+rk4 (h = {1e3 * h:.4g} ms)"
 
     def replace(self, **kw) -> LoopSettings:
+        """A copy with some fields changed (validated as the constructor does).
+
+        Parameters
+        ----------
+        **kw
+            Field name -> new value.
+
+        Returns
+        -------
+        LoopSettings
+
+        Raises
+        ------
+        InputError
+            If the new settings are refused.
+        """
         return dataclasses.replace(self, **kw)
 
 
@@ -83,10 +124,44 @@ RK4_MAX_STEP = 1e-3  # s, the largest RK4 substep of a sampled loop
 @dataclass(frozen=True)
 class Drive:
     """What separates a real drive from the paper's ideal one, as numbers of a run (no graph change).
-    Units in the comments.
 
     Saturation, friction and the velocity limit act on the plant; delay and sensing act on
     the controller and need a sampled loop (LoopSettings.sample_rate).
+
+    Parameters
+    ----------
+    tau_max : float or None, optional
+        Per-joint torque limit applied to tau_cmd, N m; None: none.
+    delay : bool, optional
+        One-sample computation delay (sampled loop).
+    noise_sigma : float, optional
+        Standard deviation of Gaussian noise on the measured theta, rad (sampled loop).
+    noise_seed : int, optional
+        Seed of that noise.
+    encoder_counts : int or None, optional
+        Encoder counts per revolution, >= 2; None: no quantisation (sampled loop).
+    velocity : {"plant", "difference"}, optional
+        The theta' the law sees: the plant's, or the filtered difference of the measurements (sampled loop).
+    velocity_filter_hz : float, optional
+        Cut-off of the first-order low-pass on the difference, Hz.
+    m_load : float, optional
+        Plant payload the controller's model does not know, kg.
+    mismatch_m1, mismatch_m_b, mismatch_I_ly : float, optional
+        Plant m1, m_b and I_ly over the nominal ones.
+    viscous : float, optional
+        Joint viscous friction, N m s/rad.
+    coulomb : float, optional
+        Joint Coulomb friction, N m, smoothed as coulomb tanh(theta' / coulomb_eps).
+    coulomb_eps : float, optional
+        rad/s.
+    v_max : float or None, optional
+        rad/s; the drive fades out torque that pushes |theta'| past it (it cannot brake). None: none.
+
+    Raises
+    ------
+    InputError
+        If a number is negative, not finite, zero where it must be positive, encoder_counts is not an
+        integer >= 2, or velocity is unknown.
     """
 
     tau_max: float | None = None  # N m, per-joint torque limit applied to tau_cmd; None: none
@@ -128,17 +203,53 @@ class Drive:
 
     @property
     def sensing(self) -> bool:
-        """Delay, noise, quantisation or a difference velocity: only a sampled loop has them."""
+        """True if the drive has delay, noise, quantisation or a difference velocity (sampled loop only)."""
         return bool(self.delay or self.noise_sigma or self.encoder_counts or self.velocity != "plant")
 
     def replace(self, **kw) -> Drive:
+        """A copy with some fields changed (validated as the constructor does).
+
+        Parameters
+        ----------
+        **kw
+            Field name -> new value.
+
+        Returns
+        -------
+        Drive
+
+        Raises
+        ------
+        InputError
+            If a new value is refused.
+        """
         return dataclasses.replace(self, **kw)
 
 
 @dataclass(frozen=True)
 class Scenario:
-    """A named pair: the loop settings it needs (sampling, soft start) and the numbers of its runs
-    (disturbance, drive)."""
+    """A numbered scenario: the loop settings it needs and the numbers of its runs.
+
+    Parameters
+    ----------
+    number : int
+        Its number in `SCENARIOS`.
+    name : str
+        Short name.
+    disturbance : DisturbanceSpec
+        The joint-torque disturbance.
+    description : str
+        One line for the printed tables.
+    drive : Drive, optional
+        Saturation, friction, payload, sensing.
+    settings : LoopSettings, optional
+        Sampling, soft start, formulation.
+
+    Raises
+    ------
+    InputError
+        If the drive has sensing (delay, noise, quantisation, a difference velocity) without sampled control.
+    """
 
     number: int
     name: str
@@ -181,9 +292,31 @@ DRIVE_FIELDS = tuple(f.name for f in dataclasses.fields(Drive))
 
 def get_scenario(number: int, disturbance: str | None = None, seed: int = 0, scale: float = 1.0,
                  **changes) -> Scenario:
-    """Scenario `number`; `disturbance` (paper | random | none) replaces its own profile; changes
-    override fields of its LoopSettings (e.g. soft_start=0.5, sample_rate=250) or of its Drive
-    (e.g. tau_max=10); None leaves a field as the scenario has it."""
+    """A numbered scenario, with its disturbance, settings or drive changed.
+
+    Parameters
+    ----------
+    number : int
+        A key of `SCENARIOS`.
+    disturbance : {"paper", "random", "none", "scenario"} or None, optional
+        Replaces the scenario's own profile kind; None or "scenario": keep it.
+    seed : int, optional
+        Seed of a random disturbance.
+    scale : float, optional
+        Factor on the disturbance amplitude.
+    **changes
+        Fields of its LoopSettings (e.g. soft_start=0.5, sample_rate=250) or of its Drive (e.g. tau_max=10);
+        None leaves a field as the scenario has it.
+
+    Returns
+    -------
+    Scenario
+
+    Raises
+    ------
+    InputError
+        If the scenario does not exist, a change names an unknown field, or a new value is refused.
+    """
     try:
         sc = SCENARIOS[int(number)]
     except (KeyError, ValueError, TypeError):

@@ -27,6 +27,23 @@ HOME = np.array([0.0, 0.0, -0.7])  # m, start pose (docs/conventions.md)
 
 
 def check_trajectory(name: str) -> str:
+    """Check a trajectory name.
+
+    Parameters
+    ----------
+    name : str
+        A key of `TRAJECTORIES`.
+
+    Returns
+    -------
+    str
+        The name.
+
+    Raises
+    ------
+    InputError
+        If the name is unknown.
+    """
     if name not in TRAJECTORIES:
         raise InputError(f"trajectory: unknown {name!r}, expected one of {', '.join(TRAJECTORIES)}")
     return name
@@ -34,15 +51,39 @@ def check_trajectory(name: str) -> str:
 
 @dataclass(frozen=True)
 class Reference:
-    """`cartesian(t) -> p, dp, ddp` (m, m/s, m/s^2) and `joint(t) -> theta, dtheta, ddtheta`
-    (rad, rad/s, rad/s^2), CasADi Functions of scalar t; derivatives are exact (AD in t)."""
+    """A reference trajectory as CasADi Functions of scalar t (s); derivatives are exact (AD in t).
+
+    Parameters
+    ----------
+    name : str
+        The path's name (with `+softT` for a soft start of T s).
+    cartesian : casadi.Function
+        t -> p, dp, ddp (3,) each: m, m/s, m/s^2.
+    joint : casadi.Function
+        t -> theta, dtheta, ddtheta (3,) each: rad, rad/s, rad/s^2.
+    """
 
     name: str
     cartesian: ca.Function
     joint: ca.Function
 
     def check_reachable(self, robot: DeltaRobot, duration: float, samples_per_s: int = 200) -> None:
-        """Raise UnreachableError if the path leaves the workspace on [0, duration]."""
+        """Check that the path stays in the workspace, on an even grid of [0, duration].
+
+        Parameters
+        ----------
+        robot : DeltaRobot
+            The robot whose inverse kinematics is checked.
+        duration : float
+            s.
+        samples_per_s : int, optional
+            Grid points per second.
+
+        Raises
+        ------
+        UnreachableError
+            At the first grid point off the workspace, naming the time.
+        """
         ts = np.linspace(0.0, duration, max(2, int(duration * samples_per_s) + 1))
         P = np.asarray(self.cartesian.map(len(ts))(ts)[0]).T
         for tk, pk in zip(ts, P):
@@ -53,8 +94,23 @@ class Reference:
 
 
 def soft_start_path(path: Callable[[ca.SX], ca.SX], T: float) -> Callable[[ca.SX], ca.SX]:
-    """Home at rest, then a quintic that meets the path's position, velocity and acceleration
-    at t = T (C2), then the path shifted by T."""
+    """A path that starts at home at rest and joins `path` smoothly.
+
+    A quintic from `HOME` at rest meets the path's position, velocity and acceleration at t = T (C2);
+    after T the path follows, shifted by T.
+
+    Parameters
+    ----------
+    path : callable
+        casadi.SX t -> p (3,), m.
+    T : float
+        Duration of the approach, s.
+
+    Returns
+    -------
+    callable
+        casadi.SX t -> p (3,), m.
+    """
     tau = ca.SX.sym("tau")
     q = path(tau)
     dq = ca.jacobian(q, tau)
@@ -76,7 +132,26 @@ def soft_start_path(path: Callable[[ca.SX], ca.SX], T: float) -> Callable[[ca.SX
 
 
 def make_reference(name: str, robot: DeltaRobot, soft_start: float | None = None) -> Reference:
-    """soft_start: seconds of quintic approach from home at rest before the path begins (None: none)."""
+    """The reference of a named path on a robot, joint references by its inverse kinematics.
+
+    Parameters
+    ----------
+    name : str
+        A key of `TRAJECTORIES`.
+    robot : DeltaRobot
+        The robot whose `ik` turns the path into joint references.
+    soft_start : float or None, optional
+        s of quintic approach from home at rest before the path begins (`soft_start_path`); None: none.
+
+    Returns
+    -------
+    Reference
+
+    Raises
+    ------
+    InputError
+        If the name is unknown or soft_start is not a positive number.
+    """
     path = TRAJECTORIES[check_trajectory(name)]
     if soft_start is not None:
         if not (np.isfinite(soft_start) and soft_start > 0):

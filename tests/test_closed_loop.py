@@ -146,3 +146,40 @@ def test_solver_warnings_are_collected_not_hidden(closed_loop):
     starved = closed_loop("pd", LoopSettings("ode", options=IntegratorOptions(max_num_steps=20, warnings=True)))
     with pytest.raises(SimulationError, match="the solver said: At t = "):
         starved.run(scenario=1, duration=1.0)
+
+
+def test_a_vector_layout_splits_and_joins_by_name():
+    import casadi as ca
+
+    from controllers.layout import VectorLayout
+
+    lay = VectorLayout((("a", 2), ("empty", 0), ("b", 3)))
+    assert lay.size == 5 and lay.slice("b") == slice(2, 5) and lay.slice("empty") == slice(2, 2)
+    v = ca.SX.sym("v", 5)
+    parts = lay.split(v)
+    assert list(parts) == ["a", "empty", "b"] and parts["empty"].numel() == 0
+    assert ca.is_equal(lay.join(parts), v, 1)
+    rows = lay.split(np.arange(10.0).reshape(5, 2))  # a numeric array: its rows
+    np.testing.assert_array_equal(rows["b"], [[4, 5], [6, 7], [8, 9]])
+    with pytest.raises(ValueError, match="expected 5 entries, got 4"):
+        lay.split(ca.SX.sym("w", 4))
+    with pytest.raises(KeyError, match=r"missing \['b'\]"):
+        lay.join({"a": parts["a"], "empty": parts["empty"]})
+    with pytest.raises(ValueError, match="block 'b': expected 3 entries, got 2"):
+        lay.join({**parts, "b": parts["a"]})
+
+
+def test_both_loops_build_on_one_graph(loop_for):
+    """The sampled loop takes the continuous loop's LoopGraph (law, reference, robots, parameters) and lays out
+    its state by name; the continuous loop's state is the formulation's, then the law's own."""
+    sc = get_scenario(3)
+    loop = loop_for("stsmc", sc)  # a law with states of its own
+    samp = loop.sampled(0.5)
+    g = samp.graph
+    assert g is loop.graph
+    assert (loop.law, loop.layout, loop.reference, loop.plant, loop.gains_cls) == (
+        g.law, g.layout, g.reference, g.plant, g.gains_cls)
+    assert loop.states.names == ("plant", "xc") and loop.states.slice("xc") == loop.i_xc
+    assert loop.nx == loop.form.nx + g.n_xc and g.n_xc == loop.law.n_state > 0
+    assert samp.states.names == ("plant", "quad", "theta_meas", "v_filtered", "tau_cmd", "xc")
+    assert samp.states.size == 6 + 15 + 9 + g.n_xc and samp.states.slice("xc").stop == samp.states.size

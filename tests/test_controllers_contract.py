@@ -239,3 +239,30 @@ def test_a_controller_file_with_a_gap_is_refused(toy_slot, changes, needle):
     with pytest.raises(TypeError, match=needle):
         toy_class(toy_gains(), **changes)
     assert CONTROLLERS == before  # nothing registered
+
+
+def test_an_unregistered_subclass_is_taken_wherever_a_name_is():
+    """A Controller subclass defined without register=True (a throwaway: PD with twice its command, under PD's
+    name) is what ClosedLoop, shared_loop and simulate build, in the continuous and in the sampled loop; it enters
+    no catalog, and shared_loop keeps it under the class, not under the name it shares with PD."""
+    from controllers import PD, simulate
+    from controllers.closed_loop import ClosedLoop, shared_loop
+    from model.scenarios import get_scenario
+
+    class TwicePD(PD):
+        def torque(self, s, k):
+            return 2 * super().torque(s, k)
+
+    before = dict(CONTROLLERS)
+    for sc in (get_scenario(1), get_scenario(3)):  # continuous; sampled at 1 kHz with a one-sample delay
+        pd, twice = shared_loop("pd", sc.settings), shared_loop(TwicePD, sc.settings)
+        assert twice is not pd and twice is shared_loop(TwicePD, sc.settings)
+        assert type(twice.law) is TwicePD and twice.controller_cls is TwicePD and twice.controller == "pd"
+        a, b = twice.run(scenario=sc, duration=0.1), pd.run(scenario=sc, duration=0.1)
+        assert np.max(np.abs(b.tau0)) > 1.0  # a command to double
+        np.testing.assert_allclose(a.tau0, 2 * b.tau0, rtol=1e-12)
+    mine = ClosedLoop(TwicePD, controller_options={"gravity_compensation": False})
+    assert type(mine.law) is TwicePD and not mine.law.gravity_compensation
+    run, ref = (simulate(c, scenario=1, duration=0.05, dt=1e-2) for c in (TwicePD, "pd"))
+    np.testing.assert_allclose(run.tau_cmd[0], 2 * ref.tau_cmd[0], rtol=1e-12)
+    assert CONTROLLERS == before and TwicePD not in CONTROLLERS.values()

@@ -12,7 +12,7 @@ MARKERS = {  # a column or row each table must print
     "jit-flags": ("JIT -O1 (project default)", "interpreted (no JIT)", "build median [s]", "run median [ms]"),
     "idas-options": ("default (project options)", "newton_scheme gmres", "median [ms]", "ratio"),
     "batching": ('integrator.map(8, "thread", 2)', "Python loop of 8 calls", "median [ms per run]"),
-    "dense-output": ("before commit 0f67a92", "mapped once per grid size", "output stage median [ms]"),
+    "dense-output": ("the code it replaced", "mapped once per grid size", "output stage median [ms]"),
     "journal": ("stock Optuna", "open_storage('journal:PATH')", "trials/s median", "2 workers against 1"),
     "default-gains": ("Kp = 600, Kd = 100", "c1 = (25, 10, 10), c2 = (25, 20, 20)", "max |t - paper| [s]"),
 }

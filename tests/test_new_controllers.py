@@ -75,7 +75,7 @@ def test_stsmc_default_figures(loops):
     np.testing.assert_allclose(res.metrics()["convergence_time"].to_numpy(), (0.116, 0.548, 0.603), atol=2e-3)
     np.testing.assert_allclose(res.tau0, numpy_tau0("stsmc"), rtol=1e-9)
     np.testing.assert_allclose(res.tau0, (-129.21, 25.20, 29.85), atol=0.01)
-    # scenario 2: the step of d1 at 2 s does not show in e1 (docs of STSMCGains)
+    # scenario 2: the step of d1 at 2 s does not show in e1 (docs/controllers.md, Super-twisting)
     r2 = loop.run(scenario=2, start="home", duration=3.0, dt=1e-3)
     around = np.max(np.abs(r2.err[window(r2, 1.9, 2.5)]), axis=0)
     before = np.max(np.abs(r2.err[window(r2, 1.5, 1.9)]), axis=0)
@@ -84,7 +84,7 @@ def test_stsmc_default_figures(loops):
 
 
 def test_stsmc_gains_meet_the_super_twisting_conditions():
-    """Levant's and Moreno-Osorio's sufficient conditions with L = 15 rad/s^3 (STSMCGains)."""
+    """Levant's and Moreno-Osorio's sufficient conditions with L = 15 rad/s^3 (docs/controllers.md)."""
     g, L = STSMCGains(), 15.0
     k1, k2 = np.asarray(g.k1), np.asarray(g.k2)
     assert np.all(k2 > L) and np.all(k1**2 >= 4 * L * (k2 + L) / (k2 - L))

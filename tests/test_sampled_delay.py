@@ -44,3 +44,24 @@ def test_every_row_holds_the_previous_samples_command(run):
     assert len(res.t) == round(T * sc.settings.sample_rate) + 1  # one row per sample, plus t = T
     want = law_at(loop, res, range(len(res.t) - 1))
     np.testing.assert_allclose(res.tau_cmd[1:], want, rtol=1e-12, atol=1e-12 * np.max(np.abs(want)))
+
+
+def test_the_sampled_loop_needs_only_the_graph_and_carries_its_state_by_name(run):
+    """A SampledLoop built from a LoopGraph alone (no ClosedLoop) runs the same numbers; its state's named blocks
+    hold what their names say: the plant at the next sample, the sample's measurement and its fresh command."""
+    from controllers.graph import LoopGraph
+    from controllers.sampled import SampledLoop
+
+    loop, sc, res = run
+    own = SampledLoop(LoopGraph("bsmc", loop.settings, loop.params), sc.settings.sample_rate, T)
+    again = own.run(BSMCGains(), sc, dt=1e-3)
+    for f in ("t", "theta", "dtheta", "tau", "tau_cmd", "theta_meas", "ise", "effort"):
+        np.testing.assert_array_equal(getattr(again, f), getattr(res, f))
+    P = own.graph.parameters(BSMCGains(), sc)
+    Xs, _, tau_now = own.sim(own.initial_state("home"), np.vstack([np.arange(own.N) * own.Ts, np.zeros((3, own.N))]),
+                             P)
+    parts = own.states.split(np.asarray(Xs))  # one column per sample, after it
+    np.testing.assert_array_equal(own.form.joints(parts["plant"])[0].T, res.theta[1:])
+    np.testing.assert_array_equal(parts["theta_meas"].T, res.theta_meas[:-1])
+    np.testing.assert_array_equal(parts["tau_cmd"], np.asarray(tau_now))
+    np.testing.assert_array_equal(res.tau_cmd[1:], np.asarray(tau_now).T)  # with the delay, held one sample

@@ -59,7 +59,17 @@ EXPERIMENTS: dict[str, Callable[[Config], tuple[str, pd.DataFrame, list[str]]]] 
 
 
 def selected(names: list[str]) -> list[str]:
-    """The experiments to run, in the order given (`all`: every one), each once."""
+    """The experiments to run, in the order given, each once.
+
+    Parameters
+    ----------
+    names : list of str
+        Keys of `EXPERIMENTS`, or "all" for every one in their order.
+
+    Returns
+    -------
+    list of str
+    """
     out: list[str] = []
     for name in names:
         for n in (EXPERIMENTS if name == "all" else [name]):
@@ -69,6 +79,19 @@ def selected(names: list[str]) -> list[str]:
 
 
 def header(cfg: Config, names: list[str]) -> str:
+    """The first line printed: the experiments, the JIT state, the versions, the machine and its load.
+
+    Parameters
+    ----------
+    cfg : Config
+        The run configuration (repeats, quick).
+    names : list of str
+        The experiments to run.
+
+    Returns
+    -------
+    str
+    """
     load = ", ".join(f"{v:.2f}" for v in os.getloadavg()) if hasattr(os, "getloadavg") else "n/a"
     return (f"studies.experiments {' '.join(names)}: {jit_status()}; CasADi {ca.__version__}, Optuna "
             f"{optuna.__version__}, Python {platform.python_version()}; {os.cpu_count()} CPUs, load average {load}; "
@@ -76,6 +99,25 @@ def header(cfg: Config, names: list[str]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run the named experiments and print their tables.
+
+    Parameters
+    ----------
+    argv : list of str or None, optional
+        The command's arguments; None: sys.argv[1:].
+
+    Returns
+    -------
+    int
+        0.
+
+    Raises
+    ------
+    InputError
+        If --repeat or --trials is too small.
+    SystemExit
+        With code 2, from the argument parser, for an unknown experiment or flag.
+    """
     ap = ArgumentParser(prog="python -m studies.experiments", description=__doc__.splitlines()[0])
     ap.add_argument("names", nargs="+", metavar="NAME", choices=[*EXPERIMENTS, "all"],
                     help=f"experiments to run: {', '.join(EXPERIMENTS)}, or all")

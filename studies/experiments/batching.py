@@ -14,7 +14,21 @@ from studies.experiments.common import Config, measure, spread
 
 
 def batching_gains(loop: ClosedLoop, n: int = 8, seed: int = 0) -> list:
-    """n gain sets: the defaults, then the defaults with every entry scaled by a factor in [0.6, 1.65]."""
+    """Gain sets near the defaults: the defaults, then the defaults with every entry scaled at random.
+
+    Parameters
+    ----------
+    loop : ClosedLoop
+        Its gains class gives the defaults.
+    n : int, optional
+        How many sets.
+    seed : int, optional
+        Seed of the factors, exp(U(-0.5, 0.5)), in [0.6, 1.65].
+
+    Returns
+    -------
+    list of Gains
+    """
     base = loop.gains_cls().vector()
     rng = np.random.default_rng(seed)
     ks = [base] + [base * np.exp(rng.uniform(-0.5, 0.5, base.size)) for _ in range(n - 1)]
@@ -22,6 +36,22 @@ def batching_gains(loop: ClosedLoop, n: int = 8, seed: int = 0) -> list:
 
 
 def exp_batching(cfg: Config) -> tuple[str, pd.DataFrame, list[str]]:
+    """batching: 8 BSMC gain sets in one mapped integrator call against a Python loop of 8 calls.
+
+    Parameters
+    ----------
+    cfg : Config
+        Repeats and sizes.
+
+    Returns
+    -------
+    title : str
+        The table's title, naming the setup and the baseline of `ratio`.
+    table : pandas.DataFrame
+        One row per variant.
+    notes : list of str
+        Lines printed under the table.
+    """
     n = 8
     loop = ClosedLoop("bsmc", LoopSettings(formulation="ode"))
     sc = get_scenario(2)

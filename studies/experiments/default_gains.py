@@ -20,25 +20,77 @@ QUICK_BSP_GRID = (10.0, 20.0, 25.0)
 
 
 def pd_candidates(quick: bool) -> list[PDGains]:
+    """The PD grid: every (Kp, Kd) of `PD_GRID` (quick: `QUICK_PD_GRID`), the same on every joint.
+
+    Parameters
+    ----------
+    quick : bool
+        Use the reduced grid.
+
+    Returns
+    -------
+    list of PDGains
+    """
     grid = QUICK_PD_GRID if quick else PD_GRID
     return [PDGains(kp=(kp,) * 3, kd=(kd,) * 3) for kp, kd in itertools.product(grid["kp"], grid["kd"])]
 
 
 def bsp_candidates(quick: bool) -> list[BSPGains]:
-    """c1, c2 per joint group: joint 1 gets (a1, a2), joints 2 and 3 share (b1, b2)."""
+    """The backstepping grid: c1, c2 per joint group, joint 1 gets (a1, a2), joints 2 and 3 share (b1, b2).
+
+    Parameters
+    ----------
+    quick : bool
+        Use the reduced grid (`QUICK_BSP_GRID` instead of `BSP_GRID`).
+
+    Returns
+    -------
+    list of BSPGains
+    """
     grid = QUICK_BSP_GRID if quick else BSP_GRID
     return [BSPGains(c1=(a1, b1, b1), c2=(a2, b2, b2)) for a1, a2, b1, b2 in itertools.product(grid, repeat=4)]
 
 
 def describe(gains) -> str:
+    """The gains in one line, as the table prints them.
+
+    Parameters
+    ----------
+    gains : PDGains or BSPGains
+        A candidate.
+
+    Returns
+    -------
+    str
+        "Kp = 600, Kd = 100" (joint 1's PD gains: the grid sets all joints alike) or "c1 = (...), c2 = (...)".
+    """
     if isinstance(gains, PDGains):
         return f"Kp = {gains.kp[0]:g}, Kd = {gains.kd[0]:g}"
     return f"c1 = ({', '.join(f'{v:g}' for v in gains.c1)}), c2 = ({', '.join(f'{v:g}' for v in gains.c2)})"
 
 
 def grid_search(controller: str, candidates: list, paper: tuple[float, ...]) -> pd.DataFrame:
-    """Convergence times (s) of every candidate, scenario 1 from home, 10 s, reduced DAE: from tracked runs,
-    which read the joint errors on the same 1 ms grid (same integrator) as run(dt=1e-3).metrics()."""
+    """Convergence times of every candidate, ranked by their distance to the paper's.
+
+    Scenario 1 from home, 10 s, reduced DAE: from tracked runs, which read the joint errors on the same
+    1 ms grid (same integrator) as run(dt=1e-3).metrics().
+
+    Parameters
+    ----------
+    controller : str
+        "pd" or "bsp".
+    candidates : list of Gains
+        The grid.
+    paper : tuple of 3 float
+        The paper's convergence times, s.
+
+    Returns
+    -------
+    pandas.DataFrame
+        One row per candidate, best first: rank (by the max over joints of |t - paper|, ties by the sum), the
+        gains, conv 1..3 [s] (NaN: never, or the run failed), the two distances [s], rank by sum, and the
+        Gains object in `_g`.
+    """
     loop = ClosedLoop(controller)
     rows = []
     for g in candidates:
@@ -58,6 +110,22 @@ def grid_search(controller: str, candidates: list, paper: tuple[float, ...]) -> 
 
 
 def exp_default_gains(cfg: Config) -> tuple[str, pd.DataFrame, list[str]]:
+    """default-gains: the grid search behind the default PD and backstepping gains.
+
+    Parameters
+    ----------
+    cfg : Config
+        Repeats and sizes.
+
+    Returns
+    -------
+    title : str
+        The table's title, naming the setup and the baseline of `ratio`.
+    table : pandas.DataFrame
+        One row per variant.
+    notes : list of str
+        Lines printed under the table.
+    """
     from controllers import get_controller
 
     tables, notes = [], []

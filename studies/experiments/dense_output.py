@@ -14,25 +14,62 @@ from studies.experiments.common import Config, measure, spread
 
 
 class OutputStage(dict):
-    """Stands in for a ClosedLoop's `_outputs_maps` (grid size -> its mapped output Function): run() asks it
-    for the Function of its grid size and calls it on (t, X, Z, p), so the run is the project's own, SimResult
-    included, with only the output stage swapped."""
+    """Stands in for a ClosedLoop's `_outputs_maps` (grid size -> its mapped output Function).
+
+    run() asks it for the Function of its grid size and calls it on (t, X, Z, p), so the run is the
+    project's own, SimResult included, with only the output stage swapped.
+
+    Parameters
+    ----------
+    stage : callable
+        (n, t, X, Z, p) -> the output arrays, as the mapped Function returns them.
+    """
 
     def __init__(self, stage: Callable) -> None:
         super().__init__()
         self.stage = stage
 
     def get(self, n, default=None):
+        """The output stage for a grid of n points.
+
+        Parameters
+        ----------
+        n : int
+            Grid points.
+        default : object, optional
+            Ignored (dict.get's signature).
+
+        Returns
+        -------
+        callable
+            (t, X, Z, p) -> the output arrays.
+        """
         return lambda t, X, Z, p: self.stage(n, t, X, Z, p)
 
 
 def exp_dense_output(cfg: Config) -> tuple[str, pd.DataFrame, list[str]]:
+    """dense-output: a 1 kHz BSMC run with the project's output stage, the one it replaced and a Python loop.
+
+    Parameters
+    ----------
+    cfg : Config
+        Repeats and sizes.
+
+    Returns
+    -------
+    title : str
+        The table's title, naming the setup and the baseline of `ratio`.
+    table : pandas.DataFrame
+        One row per variant.
+    notes : list of str
+        Lines printed under the table.
+    """
     dt, T = 1e-3, 1.0 if cfg.quick else 10.0
     sc = get_scenario(2)
     loops = {k: ClosedLoop("bsmc", LoopSettings(formulation="reduced")) for k in ("old", "point", "project")}
     outputs = loops["project"].outputs  # the same Function in every loop
 
-    def old_stage(n, t, X, Z, p):  # controllers/closed_loop.py before commit 0f67a92, verbatim
+    def old_stage(n, t, X, Z, p):  # the replaced code of controllers/closed_loop.py, verbatim
         return outputs.map(n)(t, X, Z, np.repeat(p[:, None], n, axis=1))
 
     def point_stage(n, t, X, Z, p):  # (n_out, n) arrays, as run() turns the map's DMs into arrays
@@ -43,7 +80,7 @@ def exp_dense_output(cfg: Config) -> tuple[str, pd.DataFrame, list[str]]:
     loops["point"]._outputs_maps = OutputStage(point_stage)
     n_points = int(round(T / dt)) + 1
     labels = {
-        "old": "old: interpreted outputs.map(n) built in every run, p repeated (before commit 0f67a92)",
+        "old": "old: interpreted outputs.map(n) built in every run, p repeated (the code it replaced)",
         "point": f"per-point Python loop over loop.outputs ({n_points:,} calls)",
         "project": "project: compiled outputs, mapped once per grid size",
     }
@@ -84,8 +121,8 @@ def exp_dense_output(cfg: Config) -> tuple[str, pd.DataFrame, list[str]]:
     title = (f"dense-output: BSMC, scenario 2, one {T:g}-s run with 1 kHz output ({n_points:,} points), reduced DAE "
              f"(IDAS, JIT -O1), {cfg.repeat} repeats; the whole ClosedLoop.run(dt=1e-3), SimResult included, "
              "with only the output stage swapped; ratio: against the old code")
-    notes = ["The old code (git show 0f67a92^:controllers/closed_loop.py) mapped the interpreted `outputs` Function "
-             "over the grid with `outputs.map(n)`, built anew in every run; it did not loop over points in Python.",
+    notes = ["The old code mapped the interpreted `outputs` Function over the grid with `outputs.map(n)`, built "
+             "anew in every run; it did not loop over points in Python.",
              "output stage: the outputs alone, from one integrator result; result: every SimResult array."]
     return title, pd.DataFrame(rows), notes
 

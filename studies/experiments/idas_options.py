@@ -34,6 +34,22 @@ IDAS_VARIANTS: dict[str, dict] = {
 
 
 def exp_idas_options(cfg: Config) -> tuple[str, pd.DataFrame, list[str]]:
+    """idas-options: one BSMC run with one IDAS option changed at a time, against the project's options.
+
+    Parameters
+    ----------
+    cfg : Config
+        Repeats and sizes.
+
+    Returns
+    -------
+    title : str
+        The table's title, naming the setup and the baseline of `ratio`.
+    table : pandas.DataFrame
+        One row per variant.
+    notes : list of str
+        Lines printed under the table.
+    """
     c = bsmc_case("reduced")
     Fs: dict[str, ca.Function] = {}
     failed: dict[str, str] = {}

@@ -33,6 +33,27 @@ JIT_VARIANTS: dict[str, list[str] | None] = {
 
 
 def exp_jit_flags(cfg: Config) -> tuple[str, pd.DataFrame, list[str]]:
+    """jit-flags: build and run times of the integrator at other JIT compiler flags, and interpreted.
+
+    Parameters
+    ----------
+    cfg : Config
+        Repeats and sizes.
+
+    Returns
+    -------
+    title : str
+        The table's title, naming the setup and the baseline of `ratio`.
+    table : pandas.DataFrame
+        One row per variant.
+    notes : list of str
+        Lines printed under the table.
+
+    Raises
+    ------
+    RunError
+        If the baseline (JIT -O1) build fails twice.
+    """
     c = bsmc_case("reduced")
     builds: dict[str, list[float]] = {k: [] for k in JIT_VARIANTS}
     objects: dict[str, int] = {}
@@ -52,7 +73,7 @@ def exp_jit_flags(cfg: Config) -> tuple[str, pd.DataFrame, list[str]]:
                     try:
                         try:
                             Fs[label] = build_integrator(c.loop, opts)
-                        except RuntimeError:  # once seen in a loaded CI run and not again: one more try
+                        except RuntimeError:  # a rare failure under load: one more try
                             t0 = time.perf_counter()
                             Fs[label] = build_integrator(c.loop, opts)
                     except RuntimeError as exc:

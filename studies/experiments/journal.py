@@ -21,6 +21,19 @@ JOURNALS = ("stock Optuna: JournalStorage(JournalFileBackend(path))", "project: 
 
 
 def journal_storage(kind: str, path: Path):
+    """An Optuna storage on a journal file.
+
+    Parameters
+    ----------
+    kind : str
+        One of `JOURNALS`: stock Optuna's backend or the project's.
+    path : pathlib.Path
+        The journal file.
+
+    Returns
+    -------
+    optuna.storages.BaseStorage
+    """
     if kind == JOURNALS[0]:
         from optuna.storages import JournalStorage
         from optuna.storages.journal import JournalFileBackend
@@ -36,7 +49,24 @@ def _new_study(obj: Objective, storage) -> optuna.Study:
 
 
 def one_worker(obj: Objective, kind: str, path: Path, n: int) -> float:
-    """s for n trials in this process (like studies.bench's bench_tuning)."""
+    """Wall time of n trials of a new study in this process (like studies.bench's bench_tuning).
+
+    Parameters
+    ----------
+    obj : Objective
+        The objective.
+    kind : str
+        One of `JOURNALS`.
+    path : pathlib.Path
+        The journal file.
+    n : int
+        Trials, the enqueued baseline included.
+
+    Returns
+    -------
+    float
+        s.
+    """
     study = _new_study(obj, journal_storage(kind, path))
     t0 = time.perf_counter()
     study.optimize(lambda t: obj(t), n_trials=n, catch=(TrialFailed,))
@@ -54,7 +84,29 @@ def _worker(obj: Objective, kind: str, path: Path, name: str, n: int, w: int, ba
 
 
 def two_workers(obj: Objective, kind: str, path: Path, n: int) -> float:
-    """s from the moment both forked workers (each opening the storage itself) start to the last one's end."""
+    """Wall time of n trials on one study in two forked worker processes, each opening the storage itself.
+
+    Parameters
+    ----------
+    obj : Objective
+        The objective.
+    kind : str
+        One of `JOURNALS`.
+    path : pathlib.Path
+        The journal file.
+    n : int
+        Trials, split between the workers.
+
+    Returns
+    -------
+    float
+        s, from the moment both workers start to the last one's end.
+
+    Raises
+    ------
+    RuntimeError
+        If a worker exits with a non-zero code.
+    """
     name = _new_study(obj, journal_storage(kind, path)).study_name
     ctx = mp.get_context("fork")
     barrier, queue = ctx.Barrier(2), ctx.Queue()
@@ -81,13 +133,29 @@ def two_workers(obj: Objective, kind: str, path: Path, n: int) -> float:
 
 
 def exp_journal(cfg: Config) -> tuple[str, pd.DataFrame, list[str]]:
+    """journal: trials/s of a BSMC study on the project's journal file against stock Optuna's.
+
+    Parameters
+    ----------
+    cfg : Config
+        Repeats and sizes.
+
+    Returns
+    -------
+    title : str
+        The table's title, naming the setup and the baseline of `ratio`.
+    table : pandas.DataFrame
+        One row per variant.
+    notes : list of str
+        Lines printed under the table.
+    """
     from tuning.workers import start_method
 
     optuna.logging.set_verbosity(optuna.logging.ERROR)
     n = cfg.trials
     obj = Objective("bsmc", (2,))
     obj.baseline()  # builds the loop and the integrators before any timing
-    repeat, w_repeat = min(cfg.repeat, 5), min(cfg.repeat, 3)  # a 200-trial stock run takes about 7 s
+    repeat, w_repeat = min(cfg.repeat, 5), min(cfg.repeat, 3)  # each run is a whole study: fewer repeats
     two = cfg.two_workers and start_method() == "fork"
     notes = []
     times: dict[tuple[str, int], list[float]] = {(k, w): [] for w in ((1, 2) if two else (1,)) for k in JOURNALS}
