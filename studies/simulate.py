@@ -10,7 +10,8 @@ from pathlib import Path
 import pandas as pd
 
 from controllers import get_controller
-from controllers.closed_loop import DEFAULT_OPTIONS, shared_loop
+from controllers import simulate as run_loop
+from controllers.closed_loop import DEFAULT_OPTIONS
 from controllers.results import SimResult, shown_metrics
 from model import DeltaParams, DeltaRobot
 from model.dae import FORMULATIONS
@@ -49,7 +50,45 @@ def simulate(
     formulation: str | None = None,
     drive: dict | None = None,
 ) -> SimResult:
-    """The run `studies.simulate` makes, for other commands and tests to reuse."""
+    """The run `python -m studies.simulate` makes, for other commands and tests to reuse: the command's
+    conditions turned into a scenario and loop settings, then one `controllers.simulate` run.
+
+    Parameters
+    ----------
+    controller : str
+        A name of `controllers.CONTROLLERS`.
+    scenario : int
+        1-4 (model/scenarios.py).
+    gains_path : str, optional
+        A gains YAML (as `tuning.search` exports it) for this controller; the defaults when None.
+    params : DeltaParams, optional
+        The plant (the paper's when None).
+    trajectory, start : str
+        The reference path and the start pose, as the command's --trajectory and --start.
+    disturbance, seed, disturbance_scale
+        The scenario's disturbance replaced ('scenario': kept), its seed, and its amplitude factor.
+    duration, dt : float
+        s, the horizon and the output step.
+    formulation : str, optional
+        The plant model (the scenario's when None).
+    drive : dict, optional
+        Drive fields that replace the scenario's (as `tuning.cli.drive_overrides` returns them).
+
+    Returns
+    -------
+    SimResult
+        With the solver's warnings collected (`warnings`), unless the scenario sets its own integrator options.
+
+    Raises
+    ------
+    InputError
+        An unknown controller or scenario, a bad horizon (the message names the flag), or a reference the
+        robot cannot reach.
+    GainsFileError
+        A gains file that cannot be read or holds another controller's gains.
+    SimulationError
+        The integrator failed.
+    """
     get_controller(controller)
     check_horizon(duration, dt, prefix="--")
     gains = None
@@ -62,8 +101,7 @@ def simulate(
     make_reference(trajectory, robot, settings.soft_start).check_reachable(robot, duration)
     if settings.options is None:  # a single run reports what the solver said (tuning keeps it quiet)
         settings = settings.replace(options=dataclasses.replace(DEFAULT_OPTIONS, warnings=True))
-    loop = shared_loop(controller, settings, params)
-    return loop.run(gains, sc, start=start, duration=duration, dt=dt)
+    return run_loop(controller, gains, sc, duration=duration, dt=dt, start=start, params=params, settings=settings)
 
 
 def main(argv: list[str] | None = None) -> int:
