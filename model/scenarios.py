@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from .dae import FORMULATIONS, IntegratorOptions
 from .disturbances import DisturbanceSpec
 from .errors import InputError
-from .trajectories import check_trajectory
+from .trajectories import DEFAULT_TRAJECTORY, check_trajectory
 
 VELOCITY_SOURCES = ("plant", "difference")
 
@@ -51,7 +51,7 @@ class LoopSettings:
     """
 
     formulation: str | None = None
-    trajectory: str = "figure8"
+    trajectory: str = DEFAULT_TRAJECTORY
     sample_rate: float | None = None  # Hz
     soft_start: float | None = None  # s
     options: IntegratorOptions | None = None

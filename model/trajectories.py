@@ -23,6 +23,7 @@ def _circle(t: ca.SX) -> ca.SX:
 
 
 TRAJECTORIES: dict[str, Callable[[ca.SX], ca.SX]] = {"figure8": _figure8, "circle": _circle}
+DEFAULT_TRAJECTORY = "figure8"  # the paper's path: every command's and setting's default
 HOME = np.array([0.0, 0.0, -0.7])  # m, start pose (docs/conventions.md)
 
 

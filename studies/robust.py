@@ -20,6 +20,7 @@ from controllers.results import SHOWN_METRICS
 from model.errors import InputError
 from model.params import write_text_atomic
 from model.scenarios import get_scenario
+from model.trajectories import DEFAULT_TRAJECTORY
 from tuning.cli import ArgumentParser, add_run_options, controller_arg, drive_overrides, parse_scenario, run_cli
 from tuning.gains_io import load_gains
 from tuning.paths import check_output_dir
@@ -33,7 +34,7 @@ METRICS = ("ise", "rms_err_after_1s", "max_err_after_1s", "convergence_time", "p
 
 
 def robust_samples(controller: str, scenario: int, n: int, seed: int, gains_path: str | None = None,
-                   duration: float = 10.0, trajectory: str = "figure8", start: str = "home",
+                   duration: float = 10.0, trajectory: str = DEFAULT_TRAJECTORY, start: str = "home",
                    disturbance: str = "scenario", disturbance_scale: float = 1.0,
                    drive: dict | None = None) -> pd.DataFrame:
     """Each draw replaces the payload, the paper disturbance's phase and the noise seed of the scenario."""

@@ -31,7 +31,7 @@ from model.disturbances import DisturbanceSpec
 from model.errors import InputError
 from model.params import write_text_atomic
 from model.scenarios import LoopSettings, Scenario, get_scenario
-from model.trajectories import TRAJECTORIES
+from model.trajectories import DEFAULT_TRAJECTORY, TRAJECTORIES
 from tuning.cli import ArgumentParser, controller_arg, parse_scenario, run_cli
 from tuning.gains_io import load_gains
 from tuning.paths import check_output_dir
@@ -183,8 +183,9 @@ class Sensitivity:
     """One controller, gain set and scenario: the outputs (cost, RMS per joint) as a CasADi function of the
     parameter vector p, with x0 fixed, and their derivatives along each Direction."""
 
-    def __init__(self, controller: str, gains: Gains | None = None, scenario: int = 2, trajectory: str = "figure8",
-                 start: str = "home", duration: float = 10.0, options: IntegratorOptions = OPTIONS,
+    def __init__(self, controller: str, gains: Gains | None = None, scenario: int = 2,
+                 trajectory: str = DEFAULT_TRAJECTORY, start: str = "home", duration: float = 10.0,
+                 options: IntegratorOptions = OPTIONS,
                  fd_options: IntegratorOptions = FD_OPTIONS) -> None:
         get_controller(controller)
         _check_scenario(scenario)
@@ -369,7 +370,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--gains", help="gains YAML (default: the controller's default gains)")
     ap.add_argument("--scenario", type=parse_scenario, default=2, metavar="N",
                     help="1 nominal or 2 disturbed (3 and 4 are refused)")
-    ap.add_argument("--trajectory", default="figure8", choices=sorted(TRAJECTORIES), help="reference path")
+    ap.add_argument("--trajectory", default=DEFAULT_TRAJECTORY, choices=sorted(TRAJECTORIES), help="reference path")
     ap.add_argument("--start", default="home", choices=START_POSES, help="start pose")
     ap.add_argument("--duration", type=float, default=10.0, metavar="S", help="horizon [s], whole seconds")
     ap.add_argument("--fd-step", type=float, default=FD_STEP, metavar="H",

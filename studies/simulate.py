@@ -18,7 +18,7 @@ from model.dae import FORMULATIONS
 from model.errors import InputError, check_horizon
 from model.params import write_text_atomic
 from model.scenarios import get_scenario
-from model.trajectories import make_reference
+from model.trajectories import DEFAULT_TRAJECTORY, make_reference
 from tuning.cli import ArgumentParser, add_run_options, controller_arg, drive_overrides, parse_scenario, run_cli
 from tuning.gains_io import GainsFile, GainsFileError, load_gains
 from tuning.objective import Objective
@@ -40,7 +40,7 @@ def simulate(
     scenario: int,
     gains_path: str | None = None,
     params: DeltaParams | None = None,
-    trajectory: str = "figure8",
+    trajectory: str = DEFAULT_TRAJECTORY,
     start: str = "home",
     disturbance: str = "scenario",
     seed: int | None = None,

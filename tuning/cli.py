@@ -16,13 +16,13 @@ from controllers.closed_loop import START_POSES
 from model.disturbances import DISTURBANCE_KINDS
 from model.errors import InputError, RunError, one_line_warning
 from model.scenarios import SCENARIOS
-from model.trajectories import TRAJECTORIES
+from model.trajectories import DEFAULT_TRAJECTORY, TRAJECTORIES
 
 
 def add_run_options(ap: argparse.ArgumentParser, seed: bool = True) -> None:
     """The options every simulating command shares; seed=False where the command has its own --seed."""
     g = ap.add_argument_group("run conditions")
-    g.add_argument("--trajectory", default="figure8", choices=sorted(TRAJECTORIES), help="reference path")
+    g.add_argument("--trajectory", default=DEFAULT_TRAJECTORY, choices=sorted(TRAJECTORIES), help="reference path")
     g.add_argument("--start", default="home", choices=START_POSES,
                    help="home: at rest at (0, 0, -0.7) m; reference: on the reference at t = 0")
     g.add_argument("--disturbance", default="scenario", choices=("scenario",) + DISTURBANCE_KINDS,

@@ -23,6 +23,7 @@ from model import DeltaParams
 from model.dae import FORMULATIONS
 from model.errors import InputError
 from model.scenarios import LoopSettings, Scenario, get_scenario
+from model.trajectories import DEFAULT_TRAJECTORY
 
 from .requirements import (
     TUNER_BAND,
@@ -75,7 +76,7 @@ class Objective:
     scenarios: tuple[int, ...]
     cost: str = "ise"
     effort_weight: float = 0.0
-    trajectory: str = "figure8"
+    trajectory: str = DEFAULT_TRAJECTORY
     start: str = "home"
     disturbance: str = "scenario"
     seed: int = 0

@@ -31,7 +31,7 @@ from model.dae import FORMULATIONS
 from model.disturbances import DISTURBANCE_KINDS
 from model.errors import InputError
 from model.scenarios import SCENARIOS, get_scenario
-from model.trajectories import TRAJECTORIES
+from model.trajectories import DEFAULT_TRAJECTORY, TRAJECTORIES
 
 from .objective import COSTS, Objective
 from .requirements import EXAMPLE, REQUIREMENT_RULES, Requirement, check_scenarios, parse_requirement
@@ -186,7 +186,7 @@ class Problem:
         "--max-torque", type=float, metavar="NM",
         help="peak |tau_cmd| limit in N m, replaces the peak requirement (default: the drive's tau_max where the "
              "scenario has one, else 1.002 x the baseline's peak per joint)"))
-    trajectory: str = field(default="figure8", metadata=option(
+    trajectory: str = field(default=DEFAULT_TRAJECTORY, metadata=option(
         "--trajectory", choices=sorted(TRAJECTORIES), help="reference path"))
     start: str = field(default="home", metadata=option(
         "--start", choices=START_POSES, help="home: at rest at (0, 0, -0.7) m; reference: on the reference at t = 0"))
@@ -327,7 +327,7 @@ class Problem:
             name += f"-dscale{self.disturbance_scale:g}"
         if self.requirements:
             name += "-req" + hashlib.sha1(";".join(map(str, self.requirements)).encode()).hexdigest()[:6]
-        if self.trajectory != "figure8":
+        if self.trajectory != DEFAULT_TRAJECTORY:
             name += f"-{self.trajectory}"
         if self.start != "home":
             name += f"-{self.start}"
