@@ -117,9 +117,22 @@ class LoopGraph:
         return VectorLayout((("plant", plant_nx),) + tuple(carried) + (("xc", self.n_xc),))
 
     # ------------------------------------------------------------------ terms
-    def command(self, t, theta, dtheta, xc) -> tuple[ca.SX, ca.SX]:
-        """The law's command tau_cmd (3,) and its states' derivative xc' (n_xc,) from what it measures."""
-        return self.law.dynamics(t, theta, dtheta, xc, self.gains)
+    def command(self, t, theta, dtheta, xc, law: ca.Function | None = None) -> tuple[ca.SX, ca.SX]:
+        """The law's command tau_cmd (3,) and its states' derivative xc' (n_xc,) from what it measures.
+
+        Parameters
+        ----------
+        t, theta, dtheta, xc : casadi.SX
+            Time, the measured joint angles and velocities, the law's own states.
+        law : casadi.Function, optional
+            A law to call instead of the graph's own (with the signature of `Controller.dynamics`, given the
+            gains block as k), e.g. the compiled C of studies.codegen through `casadi.external`.
+
+        Returns
+        -------
+        tau_cmd, xc_dot : casadi.SX
+        """
+        return (self.law.dynamics if law is None else law)(t, theta, dtheta, xc, self.gains)
 
     def applied(self, tau_cmd, dtheta) -> ca.SX:
         """The torque the drive delivers for the command (saturation, velocity limit; drive.applied)."""

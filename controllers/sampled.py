@@ -63,16 +63,30 @@ class SampledLoop:
         Hz, the law's sample rate.
     duration : float
         s, a whole number of samples.
+    law : casadi.Function, optional
+        A law to run in place of the graph's own, with the signature of `Controller.dynamics`
+        ((t, theta, dtheta, xc, k) -> (tau, xc_dot), k the graph's gains block), e.g. the compiled C of
+        studies.codegen through `casadi.external` (`studies.codegen.loop_law`). The sample step then runs
+        interpreted: a JIT-compiled step would not link the library the law calls.
 
     Raises
     ------
     InputError
-        A rate that is not positive and finite, or a duration that is not a whole number of samples.
+        A rate that is not positive and finite, a duration that is not a whole number of samples, or a law whose
+        inputs or outputs have other sizes than the graph's law.
     """
 
-    def __init__(self, graph: LoopGraph, rate: float, duration: float) -> None:
+    def __init__(self, graph: LoopGraph, rate: float, duration: float, law: ca.Function | None = None) -> None:
         if not (math.isfinite(rate) and rate > 0):
             raise InputError(f"sample_rate: expected a positive rate in Hz, got {rate!r}")
+        if law is not None:
+            own = graph.law.dynamics
+            shapes = [(f.n_in(), f.n_out(), [f.size_in(i) for i in range(f.n_in())],
+                       [f.size_out(j) for j in range(f.n_out())]) for f in (own, law)]
+            if shapes[0] != shapes[1]:
+                raise InputError(f"law: {law.name()} has the inputs and outputs {shapes[1][2]} -> {shapes[1][3]}, "
+                                 f"expected those of {own.name()}: {shapes[0][2]} -> {shapes[0][3]}")
+        self.law = law
         self.graph, self.rate, self.duration = graph, rate, duration
         self.Ts = 1.0 / rate
         self.N = int(round(duration * rate))
@@ -96,7 +110,7 @@ class SampledLoop:
         th_meas = ca.if_else(qstep > 0, qstep * ca.floor(raw / ca.fmax(qstep, 1e-300) + 0.5), raw)
         v_diff = (1 - alpha) * now["v_filtered"] + alpha * (th_meas - now["theta_meas"]) / self.Ts
         v_used = ca.if_else(use_diff > 0, v_diff, dtheta)
-        tau_now, xc_dot = graph.command(t_k, th_meas, v_used, now["xc"])
+        tau_now, xc_dot = graph.command(t_k, th_meas, v_used, now["xc"], law)
         tau_cmd = ca.if_else(delay > 0, now["tau_cmd"], tau_now)  # what the drive holds over this sample
 
         ref = graph.reference
@@ -130,7 +144,7 @@ class SampledLoop:
                          "xc": now["xc"] + self.Ts * xc_dot})
         step = ca.Function("sample_step", [X, U, p], [X_next, ca.vertcat(*ys), tau_now], ["X", "U", "P"],
                            ["X_next", "Y", "tau_now"])
-        self.step = compiled(step, graph.options)
+        self.step = compiled(step, graph.options) if law is None else step  # an injected law: interpreted
         self.sim = self.step.mapaccum("sampled_sim", self.N, [0], [0])
         # the row at t = T: the first row of a sample that starts there (the held command, with or without delay)
         self.final = ca.Function("final_outputs", [X, U, p], [row(t_k, theta, dtheta)])

@@ -303,7 +303,19 @@ def bench_tuning(n_trials: int, problem: Problem | None = None) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-SECTIONS = ("build", "runs", "sampled", "scaling", "baseline", "requirements", "tuning", "workers")  # printed order
+def bench_codegen(calls: int = 100_000) -> pd.DataFrame:
+    """Each controller's law as generated C (studies.codegen, default gains): the time per call measured by a C
+    loop of `calls` calls (no Python in the timing), its median and 99th percentile in us, the timer's own cost,
+    and the median's share of a 1 ms sample period; one row per controller, with the cc flags."""
+    from studies.codegen import find_compiler, timing_table
+
+    if find_compiler() is None:
+        return pd.DataFrame([{"controller": "-", "status": "no C compiler (cc or gcc): not measured"}])
+    return pd.DataFrame(timing_table(calls))
+
+
+SECTIONS = ("build", "runs", "sampled", "scaling", "baseline", "requirements", "tuning", "workers",
+            "codegen")  # printed order
 
 
 def parse_sections(text: str) -> tuple[str, ...]:
@@ -349,7 +361,7 @@ def main(argv: list[str] | None = None, problem_cls: type[Problem] = Problem) ->
     optuna.logging.set_verbosity(optuna.logging.ERROR)
     print(f"{jit_status()}; {os.cpu_count()} cores; {datetime.date.today().isoformat()}")
 
-    runs = samp = base = req = tun = work = None
+    runs = samp = base = req = tun = work = gen = None
     if "build" in sections:
         print("build times", file=sys.stderr)
         print(format_table(bench_build(repeat), nan="-"))
@@ -388,6 +400,12 @@ def main(argv: list[str] | None = None, problem_cls: type[Problem] = Problem) ->
               file=sys.stderr)
         work = bench_workers(wt, None if a.quick else a.postgres, problem)  # PostgreSQL alone takes a minute
         print(format_table(work, nan="-"))
+
+    if "codegen" in sections:
+        print("\ncompiled law (studies.codegen, default gains): time per call, a C loop of 1e5 calls",
+              file=sys.stderr)
+        gen = bench_codegen()
+        print(format_table(gen, nan="-"))
 
     def med(c, s, jit=True, form="reduced"):
         r = runs[(runs.controller == c) & (runs.scenario == s) & (runs.jit == jit) & (runs.formulation == form)]
@@ -428,6 +446,12 @@ def main(argv: list[str] | None = None, problem_cls: type[Problem] = Problem) ->
         elif len(w):
             print(f"two_worker_speedup_{key}: {float(w['speedup'].iloc[0]):.2f}")
             print(f"two_worker_speedup_{key}_first_to_last_trial: {float(w['speedup, first to last'].iloc[0]):.2f}")
+    if gen is not None and "median [us]" in gen:
+        print(f"codegen_cc_flags: {gen['cc flags'].iloc[0]}")
+        for _, r in gen.iterrows():
+            key = r["controller"].replace("-", "_")
+            print(f"codegen_{key}_us_per_call: {r['median [us]']:.3f}")
+            print(f"codegen_{key}_share_of_1ms_pct: {r['share of 1 ms [%]']:.3f}")
     return 0
 
 
