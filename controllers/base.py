@@ -55,7 +55,7 @@ class Gains:
             raw = getattr(self, name)
             try:
                 vals = tuple(float(v) for v in np.asarray(raw, dtype=float).ravel())
-            except (TypeError, ValueError):
+            except (TypeError, ValueError, OverflowError):  # an int beyond a float's range overflows
                 raise GainsError(f"{name}: expected 3 numbers (one per joint), got {raw!r}") from None
             if len(vals) != 3:
                 raise GainsError(f"{name}: expected 3 entries (one per joint), got {len(vals)}")

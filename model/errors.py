@@ -20,12 +20,14 @@ class _Named:
         self.names = tuple(names)
 
     def in_terms(self, terms: Mapping[str, str]) -> str:
-        """The message with each of its `names` that `terms` knows said as `terms[name]` (e.g. a flag)."""
-        text = str(self)
+        """The message with each of its `names` that `terms` knows said as `terms[name]` (e.g. a flag). Quoted
+        values and words of a path or file name (storage.log, /tmp/storage/) are left as they are."""
+        parts = re.split(r"""('[^']*'|"[^"]*")""", str(self))  # odd parts: quoted values, kept
         for name in self.names:
             if name in terms:
-                text = re.sub(rf"(?<![\w-]){re.escape(name)}(?![\w-])", lambda _m, n=name: terms[n], text)
-        return text
+                word = re.compile(rf"(?<![\w\-/.]){re.escape(name)}(?![\w\-/]|\.\w)")
+                parts = [p if i % 2 else word.sub(lambda _m, n=name: terms[n], p) for i, p in enumerate(parts)]
+        return "".join(parts)
 
     def said_in(self, terms: Mapping[str, str]):
         """This error (its type and attributes) with the message and names in `terms`."""

@@ -76,9 +76,13 @@ class DeltaParams:
                 continue
             if isinstance(v, bool) or not isinstance(v, (int, float)):
                 raise ParamsError(f"{f.name}: expected a number, got {v!r}")
+            try:
+                v = float(v)
+            except OverflowError:  # an int beyond a float (a 400-digit YAML number)
+                v = math.inf
             if not math.isfinite(v):
-                raise ParamsError(f"{f.name}: expected a finite number, got {v!r}")
-            object.__setattr__(self, f.name, float(v))
+                raise ParamsError(f"{f.name}: expected a finite number, got {getattr(self, f.name)!r}")
+            object.__setattr__(self, f.name, v)
         for name in ("g", "m1", "m2", "mp", "R", "r", "L1", "L2"):
             if getattr(self, name) <= 0.0:
                 raise ParamsError(f"{name}: must be > 0, got {getattr(self, name)!r}")
@@ -155,7 +159,8 @@ class DeltaParams:
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(map(str, data)) - known)
         if unknown:
-            raise ParamsError(f"{unknown[0]}: unknown parameter in {source} (known: {', '.join(sorted(known))})")
+            name = unknown[0] if unknown[0].isidentifier() else repr(unknown[0])  # a key with a line break: one line
+            raise ParamsError(f"{name}: unknown parameter in {source} (known: {', '.join(sorted(known))})")
         return cls(**data)
 
     @classmethod
@@ -230,10 +235,16 @@ def read_yaml(path: str | os.PathLike[str], error: type[ValueError]) -> Any:
     """
     path = Path(path)
     try:
-        return yaml.safe_load(path.read_text())
+        text = path.read_text()
     except OSError as exc:
         raise error(f"{path}: cannot read ({exc.strerror})") from None
-    except yaml.YAMLError as exc:
+    except UnicodeDecodeError as exc:
+        raise error(f"{path}: not valid YAML ({exc.__class__.__name__})") from None
+    except ValueError:  # a NUL byte or a lone surrogate in the name: no file has it
+        raise error(f"{os.fspath(path)!r}: cannot read (not a valid file name)") from None
+    try:
+        return yaml.safe_load(text)
+    except Exception as exc:  # YAMLError, and the plain errors of PyYAML's constructors ('!!int ""', 2001-13-01, depth)
         raise error(f"{path}: not valid YAML ({exc.__class__.__name__})") from None
 
 

@@ -25,7 +25,7 @@ from tuning.cli import ArgumentParser, add_run_options, drive_overrides, parse_s
 from tuning.gains_io import load_gains
 from tuning.paths import check_output_dir
 from tuning.search import add_requirement_options, parse_requirements
-from tuning.storage import DEFAULT_STORAGE, open_storage, study_names
+from tuning.storage import DEFAULT_STORAGE, display_url, open_storage, storage_default, storage_help, study_names
 from tuning.study import best_trial, feasible, pareto_front
 from tuning.study_table import study_table
 from tuning.tables import format_table, to_markdown
@@ -113,11 +113,12 @@ def load_studies(storage_url: str, names: list[str] | None, all_studies: bool) -
     storage = open_storage(storage_url, create=False)  # a reading command creates no storage
     have = study_names(storage)
     if not have:
-        raise InputError(f"--storage: {storage_url} holds no study")
+        raise InputError(f"--storage: {display_url(storage_url)} holds no study")
     wanted = have if all_studies else names or []
     missing = [n for n in wanted if n not in have]
     if missing:
-        raise InputError(f"--studies: no study {missing[0]!r} in {storage_url} (it holds: {', '.join(have)})")
+        raise InputError(f"--studies: no study {missing[0]!r} in {display_url(storage_url)} "
+                         f"(it holds: {', '.join(have)})")
     return [optuna.load_study(study_name=n, storage=storage) for n in wanted]
 
 
@@ -183,7 +184,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scenarios", nargs="+", type=parse_scenario, default=[1, 2], metavar="N",
                     help="scenarios to simulate")
     ap.add_argument("--gains", nargs="*", default=[], help="exported gains YAML files to compare too")
-    ap.add_argument("--storage", default=DEFAULT_STORAGE, help="Optuna storage holding the studies")
+    ap.add_argument("--storage", default=storage_default(DEFAULT_STORAGE), metavar="URL",
+                    help=storage_help("Optuna storage holding the studies", DEFAULT_STORAGE))
     g = ap.add_mutually_exclusive_group()
     g.add_argument("--studies", nargs="+", default=None, help="studies to tabulate")
     g.add_argument("--all-studies", action="store_true", help="every study in the storage")

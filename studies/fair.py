@@ -32,10 +32,12 @@ from tuning.paths import check_output_dir
 from tuning.problem import Problem, add_problem_options, problem_from_args
 from tuning.requirements import parse_requirement
 from tuning.search import SearchConfig, run_search
-from tuning.storage import check_storage
+from tuning.storage import check_storage, storage_default, storage_help
 from tuning.tables import format_table
 
 from .compare import controller_runs, mark_best, wide_summary, write_table
+
+FAIR_STORAGE = "journal:runs/fair-journal.log"
 
 
 def build_parser(problem_cls: type[Problem] = Problem) -> ArgumentParser:
@@ -52,7 +54,8 @@ def build_parser(problem_cls: type[Problem] = Problem) -> ArgumentParser:
     ap.add_argument("--sampler", default="tpe", choices=("tpe", "nsga2"), help="a sampler that uses constraints")
     ap.add_argument("--controllers", nargs="+", default=list(CONTROLLERS), choices=list(CONTROLLERS),
                     help="controllers to tune")
-    ap.add_argument("--storage", default="journal:runs/fair-journal.log", metavar="URL", help="Optuna storage")
+    ap.add_argument("--storage", default=storage_default(FAIR_STORAGE), metavar="URL",
+                    help=storage_help("Optuna storage", FAIR_STORAGE))
     ap.add_argument("--out", default="runs/fair", metavar="DIR", help="output folder (YAML, tables)")
     ap.add_argument("--require", action="append", default=[], metavar="REQ",
                     help="a further requirement for every controller, repeatable (e.g. 'rms<=1mrad', quoted)")

@@ -14,6 +14,7 @@ from controllers.lyapunov import errors_along, v2dot
 from model.errors import InputError
 from model.params import write_text_atomic
 from tuning.cli import ArgumentParser, run_cli
+from tuning.paths import check_output_dir
 from tuning.tables import format_table, to_markdown
 
 from .plots import plt, save
@@ -172,6 +173,7 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     if not a.duration > 0:
         raise InputError(f"--duration: expected a positive number of seconds, got {a.duration}")
+    check_output_dir(a.out, "--out")  # before the runs: they take a minute
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     print(f"simulating {len(CONTROLLERS)} controllers x 2 scenarios ...", file=sys.stderr)

@@ -25,6 +25,7 @@ import sys
 import textwrap
 import threading
 import time
+import warnings
 from pathlib import Path
 
 import optuna
@@ -34,6 +35,7 @@ from optuna.storages.journal import JournalFileBackend, JournalFileSymlinkLock
 from optuna.trial import TrialState
 
 import tuning.storage as ts
+from model.errors import RunWarning
 
 optuna.logging.set_verbosity(optuna.logging.ERROR)
 posix_only = pytest.mark.skipif(os.name == "nt", reason="POSIX file semantics (fork, rlimit)")
@@ -68,18 +70,25 @@ def all_lines_parse(path) -> list[dict]:
 # ------------------------------------------------------------------ torn tails
 
 
+def run_warnings(seen) -> list[str]:
+    """The RunWarnings' messages (a library warns; the commands print each as one line)."""
+    return [str(w.message) for w in seen if issubclass(w.category, RunWarning)]
+
+
 def test_torn_tail_is_cut_on_open(tmp_path, capfd):
     log = tmp_path / "j.log"
     fill(f"journal:{log}", "a", 3)
     good = log.read_bytes()
     with open(log, "ab") as f:
         f.write(FRAGMENT)
-    capfd.readouterr()
-    ts.open_storage(f"journal:{log}")  # opening alone repairs
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        ts.open_storage(f"journal:{log}")  # opening alone repairs
     assert log.read_bytes() == good
     assert (tmp_path / "j.log.torn").read_bytes() == FRAGMENT + b"\n"
-    err = capfd.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and f"{len(FRAGMENT)} bytes" in err[0] and "j.log.torn" in err[0], err
+    said = run_warnings(seen)
+    assert len(said) == 1 and f"{len(FRAGMENT)} bytes" in said[0] and "j.log.torn" in said[0], said
+    assert "\n" not in said[0] and capfd.readouterr().err == ""  # one line, and the library prints nothing
 
 
 def test_torn_tail_is_cut_before_an_append(tmp_path, capfd):
@@ -89,12 +98,14 @@ def test_torn_tail_is_cut_before_an_append(tmp_path, capfd):
     study = fill(f"journal:{log}", "a", 2)
     with open(log, "ab") as f:
         f.write(FRAGMENT)
-    study.optimize(lambda t: t.suggest_float("x", 0, 1), n_trials=2)  # appends through the open storage
-    fill(f"journal:{log}", "b", 1)  # and one more writer after it
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        study.optimize(lambda t: t.suggest_float("x", 0, 1), n_trials=2)  # appends through the open storage
+        fill(f"journal:{log}", "b", 1)  # and one more writer after it
     all_lines_parse(log)
     assert len(stock_trials(log, "a")) == 4 and len(stock_trials(log, "b")) == 1
     assert (tmp_path / "j.log.torn").read_bytes() == FRAGMENT + b"\n"
-    assert capfd.readouterr().err.count("torn last record") == 1
+    assert sum("torn last record" in m for m in run_warnings(seen)) == 1
 
 
 @posix_only
@@ -195,11 +206,13 @@ def test_a_dead_writers_lock_is_taken_over_after_the_grace_period(tmp_path, monk
     fill("journal:runs/j.log", "a", 1)
     os.symlink("runs/j.log", "runs/j.log.lock")  # what JournalFileSymlinkLock("runs/j.log") creates
     t0 = time.monotonic()
-    with ts.JournalLock("runs/j.log", grace_period=1):
-        waited = time.monotonic() - t0
-        assert os.path.islink("runs/j.log.lock")  # ours now
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        with ts.JournalLock("runs/j.log", grace_period=1):
+            waited = time.monotonic() - t0
+            assert os.path.islink("runs/j.log.lock")  # ours now
     assert waited >= 1 and not os.path.lexists("runs/j.log.lock")  # not before the grace period (no upper bound)
-    assert "taking it over" in capfd.readouterr().err
+    assert any("taking it over" in m for m in run_warnings(seen))
 
 
 def test_importable_and_locked_without_fcntl(tmp_path, cli_env):

@@ -104,6 +104,12 @@ class ArgumentParser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
+def as_flags(exc: InputError | RunError) -> str:
+    """The message with the fields it names said as flags: a field name_x is the flag --name-x. A command whose
+    flags differ from that says its own first (tuning.search.said_in)."""
+    return exc.in_terms({n: "--" + n.replace("_", "-") for n in exc.names if not n.startswith("-")})
+
+
 def run_cli(main: Callable[[list[str] | None], int], argv: list[str] | None = None) -> int:
     """Map exceptions to one-line messages: bad input -> 2, failed run -> 1; warnings print as one line."""
     with warnings.catch_warnings():
@@ -115,10 +121,10 @@ def _run(main: Callable[[list[str] | None], int], argv: list[str] | None) -> int
     try:
         return main(argv)
     except InputError as exc:  # validation: parameters, gains, drive, requirements, storage URLs, output paths
-        print(f"error: {exc}", file=sys.stderr)
+        print(f"error: {as_flags(exc)}", file=sys.stderr)
         return 2
     except RunError as exc:  # a failed run, an unreachable storage: the message says which
-        print(f"error: {exc}", file=sys.stderr)
+        print(f"error: {as_flags(exc)}", file=sys.stderr)
         return 1
     except (ValueError, OSError) as exc:  # anything else at run time (a full disk, ...): named by its type
         print(f"error: {exc.__class__.__name__}: {exc}", file=sys.stderr)

@@ -69,7 +69,7 @@ def load_gains(path: str | os.PathLike[str], controller: str | None = None) -> G
     if unknown:
         raise GainsFileError(f"{path}: unknown key {unknown[0]!r} (expected {', '.join(TOP_KEYS)})")
     name = doc.get("controller")
-    if name not in CONTROLLERS:
+    if not isinstance(name, str) or name not in CONTROLLERS:  # a list is no name (and unhashable)
         raise GainsFileError(f"{path}: controller: expected one of {', '.join(CONTROLLERS)}, got {name!r}")
     if controller is not None and name != controller:
         raise GainsFileError(f"{path}: controller: the file holds gains for {name!r}, not {controller!r}")
@@ -80,6 +80,8 @@ def load_gains(path: str | os.PathLike[str], controller: str | None = None) -> G
     except ValueError as exc:  # the message names the field already ("gains: unknown gain 'etta'")
         msg = str(exc)
         raise GainsFileError(f"{path}: {msg if msg.startswith('gains') else 'gains: ' + msg}") from None
+    except OverflowError:  # Gains' float() of an int beyond a float (a 400-digit YAML number)
+        raise GainsFileError(f"{path}: gains: a number beyond a float's range") from None
     try:
         model = DeltaParams.from_dict(doc["model"], source="model") if doc.get("model") is not None else None
     except ValueError as exc:

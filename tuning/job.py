@@ -36,7 +36,7 @@ from .objective import Objective
 from .problem import Problem
 from .refine import check_refine, refine_search
 from .space import SPACES, gains_to_params, params_to_gains
-from .storage import DEFAULT_STORAGE, check_storage, open_storage, storage_path, study_names
+from .storage import DEFAULT_STORAGE, check_storage, display_url, open_storage, storage_path, study_names
 from .study import (
     CONSTRAINT_AWARE,
     MULTI_OBJECTIVE,
@@ -331,7 +331,7 @@ class TuningResult:
     n_run: int
     refine_wall: float = 0.0
     refine_budget: float | None = None
-    storage_label: str = "in memory"
+    storage_label: str = "in memory"  # the storage as shown (tuning.storage.display_url: no password)
     objective: Objective | None = field(default=None, repr=False)  # the one that scored this run's trials
 
     @property
@@ -399,7 +399,8 @@ def execute(cfg: SearchConfig, stop: GracefulStop, log: Callable[[str], None], c
             path = storage_path(cfg.storage)
             if (path is not None and not path.exists()) or name not in study_names(open_storage(cfg.storage,
                                                                                                    create=False)):
-                raise InputError(f"trials 0: no study {name!r} in {cfg.storage} to export from", names=("trials",))
+                raise InputError(f"trials 0: no study {name!r} in {display_url(cfg.storage)} to export from",
+                                 names=("trials",))
         storage = open_storage(cfg.storage)
     study, n_existing = _open_or_create(cfg, storage, name)
     n_run = cfg.trials if cfg.total is None else max(0, cfg.total - n_existing)
@@ -411,8 +412,8 @@ def execute(cfg: SearchConfig, stop: GracefulStop, log: Callable[[str], None], c
     if shared:
         reap_stale(study, storage, spec.grace)
     aware = "uses" if cfg.sampler_name in CONSTRAINT_AWARE else "ignores"
-    log(f"study {name!r} in {cfg.storage if shared else 'memory'}: {n_existing} trials so far; running {n_run} "
-        f"more with {cfg.sampler_name} ({aware} the requirements as constraints)"
+    log(f"study {name!r} in {display_url(cfg.storage) if shared else 'memory'}: {n_existing} trials so far; "
+        f"running {n_run} more with {cfg.sampler_name} ({aware} the requirements as constraints)"
         + (f" on {cfg.workers} worker processes" if cfg.workers > 1 else ""))
 
     obj.baseline()  # the requirements, once, before the clock starts (the workers inherit them)
@@ -492,7 +493,7 @@ def execute(cfg: SearchConfig, stop: GracefulStop, log: Callable[[str], None], c
     if best is not None and replay_violates(rows):
         closest = best  # feasible in the tuner, not in the replay: the closest there is
     return TuningResult(problem, study, best, closest, rows, interrupted, stop.aborted, wall, n_run, refine_wall,
-                        budget, cfg.storage if shared else "in memory", obj)
+                        budget, display_url(cfg.storage) if shared else "in memory", obj)  # no password
 
 
 TUNE_TERMS = {"trials": "n_trials", "study": "study_name", "summary": "verdict"}  # SearchConfig -> tune's names

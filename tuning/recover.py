@@ -31,6 +31,7 @@ from optuna.storages.journal._storage import JournalStorageReplayResult
 from optuna.trial import TrialState
 
 from .cli import ArgumentParser, run_cli
+from .paths import can_append, can_create_in, can_read
 from .storage import StorageError, journal_lock, keep_torn
 
 RECORD_START = b'{"op_code":'
@@ -153,7 +154,8 @@ def recover(path: str | os.PathLike) -> Recovery:
         raise StorageError(f"{path}: no such journal file")
     if not path.is_file():
         raise StorageError(f"{path}: not a journal file")
-    if not os.access(path, os.R_OK | os.W_OK) or not os.access(path.parent, os.W_OK | os.X_OK):
+    # probed, not asked: os.access says yes to root for places it cannot write (/proc, /sys, a read-only mount)
+    if not (can_read(path) and can_append(path) and can_create_in(path.parent)):
         raise StorageError(f"{path}: the file and its folder must be writable")
     backup = torn = None
     with journal_lock(path):

@@ -27,7 +27,7 @@ from __future__ import annotations
 import math
 import re
 from dataclasses import dataclass
-from decimal import Decimal, InvalidOperation
+from decimal import Decimal, DecimalException, InvalidOperation
 from pathlib import Path
 
 import numpy as np
@@ -83,6 +83,13 @@ class Requirement:
         return self.scenario in (None, scenario) and self.joint in (None, joint)
 
 
+def _number(digits: str | None) -> int | None:
+    """A joint's or scenario's number (None: not given; -1: more digits than int() reads, so none that exists)."""
+    if not digits:
+        return None
+    return int(digits) if len(digits) <= 100 else -1
+
+
 def parse_requirement(text: str, source: str = "requirements") -> Requirement:
     """One requirement from its text (`EXAMPLE`); a RequirementError names `source` (a field, a flag or a file)."""
     m = _SYNTAX.match(str(text))
@@ -92,10 +99,13 @@ def parse_requirement(text: str, source: str = "requirements") -> Requirement:
     metric = m["metric"]
     if metric not in METRICS:
         raise RequirementError(f"{source}: {text!r}: unknown metric {metric!r}, expected one of {', '.join(METRICS)}")
-    joint = int(m["joint"]) if m["joint"] else None
+    joint = _number(m["joint"])
     if joint is not None and joint not in (1, 2, 3):
-        raise RequirementError(f"{source}: {text!r}: joint {joint} does not exist, expected 1, 2 or 3")
-    scenario = int(m["scenario"]) if m["scenario"] else None
+        raise RequirementError(f"{source}: {text!r}: joint {m['joint'] if joint == -1 else joint} does not exist, "
+                               "expected 1, 2 or 3")
+    scenario = _number(m["scenario"])
+    if scenario == -1:
+        raise RequirementError(f"{source}: {text!r}: scenario {m['scenario']} does not exist")
     if m["off"]:
         return Requirement(metric, None, joint, scenario)
     units = METRICS[metric][2]
@@ -107,6 +117,8 @@ def parse_requirement(text: str, source: str = "requirements") -> Requirement:
         value = float(Decimal(m["value"]).scaleb(units[unit]))
     except (InvalidOperation, ValueError):
         raise RequirementError(f"{source}: {text!r}: {m['value']!r} is not a number") from None
+    except DecimalException:  # Overflow: an exponent beyond the decimal context's, 'rms<=1e999999999'
+        value = math.inf
     if not (math.isfinite(value) and value > 0):
         raise RequirementError(f"{source}: {text!r}: expected a positive finite bound, got {m['value']}")
     if metric == "rms" and value < RMS_FLOOR:  # below what the integration error lets anyone check

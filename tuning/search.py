@@ -49,7 +49,7 @@ from .objective import Objective
 from .paths import check_output_file
 from .problem import Problem, add_problem_options, problem_flags, problem_from_args
 from .requirements import EXAMPLE, Requirement, load_requirements, parse_requirement
-from .storage import client_commands
+from .storage import PASSWORD_HINT, client_commands, has_password, storage_default, storage_help
 from .study import GracefulStop, counts, named_constraints, pareto_front
 from .tables import format_table
 from .verdict import verdict_table, violations_text
@@ -174,6 +174,8 @@ def add_run_options(ap: ArgumentParser, fields: tuple[str, ...] | None = None) -
             g = groups[group] = ap.add_mutually_exclusive_group()
         if kw.get("action") != "store_false":
             kw.setdefault("default", f.default)
+        if f.name == "storage":  # from $DELTA_STORAGE when the flag is not given, read as the parser is built
+            kw["help"], kw["default"] = storage_help(kw["help"], f.default), storage_default(f.default)
         g.add_argument(f.metadata["flag"], dest=f.name, **kw)
 
 
@@ -240,8 +242,9 @@ def report(res: SearchResult) -> None:
     if res.best.user_attrs.get("baseline"):
         print("note: no trial beat the default gains: the exported gains are the baseline itself")
     print(f"best feasible value {sum(res.best.values):.6g} (trial {res.best.number}); gains: {res.export_path}")
-    print("open the study in Optuna's own clients: " + "; ".join(client_commands(res.config.storage,
-                                                                                 study.study_name)))
+    url = res.config.storage
+    print("open the study in Optuna's own clients: " + "; ".join(client_commands(url, study.study_name))
+          + (" " + PASSWORD_HINT if has_password(url) else ""))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -5,6 +5,11 @@
 - `journal:PATH` or a path ending in `.log`: a journal file there;
 - `sqlite:///PATH`, `postgresql://...`: Optuna's RDB storage.
 
+A URL is shown (messages, log lines, the client commands, exported YAML) only through
+`display_url`, which masks its password; the commands take `--storage` from
+$DELTA_STORAGE when the flag is not given (`storage_default`), so that a URL with a
+password stays out of the shell's history. `tune()` never reads the variable.
+
 Journal files (`JournalFile`):
 
 - Locking. Every append holds Optuna's own lock, the `<log>.lock` symlink of
@@ -45,11 +50,13 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import shlex
 import time
 import warnings
 from collections.abc import Iterator
 from pathlib import Path
+from urllib.parse import unquote
 
 try:
     import fcntl
@@ -313,23 +320,38 @@ def is_journal(url: str) -> bool:
 
 
 def _check_writable_file(path: Path, what: str) -> None:
+    # probed, not asked (tuning.paths): os.access says yes to root for /proc and /sys
+    from .paths import can_append, can_create_in, name_fault, nearest_existing
+
+    if fault := name_fault(path):
+        raise StorageError(f"{what}: cannot create {str(path)!r} ({fault})", names=(what,))
     parent = path.parent if str(path.parent) else Path(".")
-    if path.exists():
-        if path.is_dir() or not os.access(path, os.W_OK):
-            raise StorageError(f"{what}: {path} is not a writable file", names=(what,))
-        return
-    probe = parent
-    while not probe.exists():  # the nearest existing ancestor must let us create the folders
-        probe = probe.parent
-    if not probe.is_dir() or not os.access(probe, os.W_OK | os.X_OK):
-        raise StorageError(f"{what}: cannot create {path} ({probe} is not writable)", names=(what,))
+    try:
+        if path.exists():
+            if path.is_dir() or not can_append(path):  # appended to: opened for append, nothing written
+                raise StorageError(f"{what}: {path} is not a writable file", names=(what,))
+            if not can_create_in(parent):  # the journal's lock files (SQLite's rollback journal) go beside it
+                raise StorageError(f"{what}: cannot write {path} (its folder is not writable)", names=(what,))
+            return
+        probe = nearest_existing(parent)  # the nearest existing ancestor must let us create the folders
+        if not probe.is_dir() or not can_create_in(probe):
+            raise StorageError(f"{what}: cannot create {path} ({probe} is not writable)", names=(what,))
+    except OSError as exc:  # stat itself fails: a folder we may not search, a name too long
+        raise StorageError(f"{what}: cannot write {path} ({exc.strerror})", names=(what,)) from None
 
 
 def _check_existing_file(path: Path, what: str) -> None:
-    if not path.exists():
-        raise StorageError(f"{what}: {path} does not exist", names=(what,))
-    if path.is_dir() or not os.access(path, os.R_OK):
-        raise StorageError(f"{what}: {path} is not a readable file", names=(what,))
+    from .paths import can_read, name_fault  # opened, not asked: os.access says yes to root
+
+    if fault := name_fault(path):
+        raise StorageError(f"{what}: {str(path)!r} does not exist ({fault})", names=(what,))
+    try:
+        if not path.exists():
+            raise StorageError(f"{what}: {path} does not exist", names=(what,))
+        if path.is_dir() or not can_read(path):
+            raise StorageError(f"{what}: {path} is not a readable file", names=(what,))
+    except OSError as exc:  # stat itself fails: a folder we may not search, a name too long
+        raise StorageError(f"{what}: cannot read {path} ({exc.strerror})", names=(what,)) from None
 
 
 def storage_path(url: str) -> Path | None:
@@ -350,8 +372,8 @@ def check_storage(url: str, create: bool = True) -> None:
         pass  # reachability is checked on open
     else:
         raise StorageError(
-            f"storage: unsupported URL {url!r} (expected journal:PATH, PATH.log, sqlite:///PATH or postgresql://...)",
-            names=("storage",))
+            f"storage: unsupported URL {display_url(url)!r} (expected journal:PATH, PATH.log, sqlite:///PATH or "
+            "postgresql://...)", names=("storage",))
 
 
 def open_storage(url: str, heartbeat_interval: int | None = None, grace_period: int | None = None,
@@ -376,18 +398,22 @@ def open_storage(url: str, heartbeat_interval: int | None = None, grace_period: 
     except StorageError:
         raise
     except OSError as exc:
+        msg = hide_password(exc, url)  # a driver's message may quote the URL
         if storage_path(url) is not None:  # a file we cannot create or open: the path is the bad input
-            raise StorageError(f"storage: cannot open {url!r}: {exc}", names=("storage",)) from None
-        raise StorageUnavailable(f"storage: cannot open {url!r}: {exc}", names=("storage",)) from None
+            raise StorageError(f"storage: cannot open {display_url(url)!r}: {msg}", names=("storage",)) from None
+        raise StorageUnavailable(f"storage: cannot open {display_url(url)!r}: {msg}", names=("storage",)) from None
     except Exception as exc:  # sqlalchemy / driver errors: unreachable server, bad credentials, not a journal
         msg = str(exc).strip().splitlines()[0] if str(exc).strip() else exc.__class__.__name__
-        raise StorageUnavailable(f"storage: cannot open {url!r}: {msg}", names=("storage",)) from None
+        raise StorageUnavailable(f"storage: cannot open {display_url(url)!r}: {hide_password(msg, url)}",
+                                 names=("storage",)) from None
 
 
 def client_commands(url: str, study_name: str) -> list[str]:
     """Commands that open the storage in Optuna's own clients: optuna-dashboard and the
     `optuna` CLI (neither accepts the tool's `journal:` prefix). File paths are made absolute:
-    the commands then work from any folder, and Optuna's lock link is not left dangling."""
+    the commands then work from any folder, and Optuna's lock link is not left dangling. A
+    server's URL is given without its password (`url_without_password`; `PASSWORD_HINT` says
+    how the clients get it)."""
     name = shlex.quote(study_name)
     if is_journal(url):
         path = shlex.quote(os.path.abspath(url.removeprefix("journal:")))
@@ -395,7 +421,7 @@ def client_commands(url: str, study_name: str) -> list[str]:
                 f"optuna trials --storage {path} --storage-class JournalFileBackend --study-name {name}"]
     if url.startswith("sqlite:///") and not url.startswith("sqlite:////") and url != "sqlite:///:memory:":
         url = "sqlite:///" + os.path.abspath(url.removeprefix("sqlite:///"))
-    u = shlex.quote(url)
+    u = shlex.quote(url_without_password(url))
     return [f"optuna-dashboard {u}", f"optuna trials --storage {u} --study-name {name}"]
 
 
@@ -408,3 +434,215 @@ def journal_lock(path: str | os.PathLike) -> Iterator[JournalLock]:
 
 def study_names(storage) -> list[str]:
     return [s.study_name for s in optuna.get_all_study_summaries(storage, include_best_trial=False)]
+
+
+# --- storage URLs as shown to people: never with their password -------------------------------------------------
+
+STORAGE_ENV = "DELTA_STORAGE"  # the commands' --storage when the flag is not given (tune() never reads it)
+MASK = "***"  # what SQLAlchemy's render_as_string(hide_password=True) puts in the password's place
+PASSWORD_HINT = "(password: set PGPASSWORD or ~/.pgpass, or name a service file entry; the URL's own is not shown)"
+_SCHEME = re.compile(r"^[A-Za-z][A-Za-z0-9+.\-]*://")
+_QUERY_PASSWORD = re.compile(r"(?i)([?&;]password=)[^&#]*")
+
+
+def storage_default(default: str) -> str:
+    """A command's --storage default, read when its parser is built: the flag, when given, wins over it.
+
+    Parameters
+    ----------
+    default : str
+        The command's own default URL.
+
+    Returns
+    -------
+    str
+        $DELTA_STORAGE when it is set and not empty, else `default`.
+    """
+    return os.environ.get(STORAGE_ENV) or default
+
+
+def storage_help(text: str, default: str) -> str:
+    """The help of a command's --storage.
+
+    Parameters
+    ----------
+    text : str
+        What the storage is for.
+    default : str
+        The command's own default URL.
+
+    Returns
+    -------
+    str
+        `text`, then where the default comes from. The variable's value is never shown: it may hold a password.
+    """
+    return f"{text} (default: ${STORAGE_ENV} if set, else {default}; the flag wins over the variable)"
+
+
+def _own_password_span(text: str) -> tuple[int, int] | None:
+    """Where the password is in scheme://user:PASSWORD@host..., read without SQLAlchemy: from after 'user:' to the
+    last '@' (a password may hold '@', '/' or '?'; masking too much shows less, never a secret). Without an '@',
+    what follows 'user:' up to the path is taken as a password unless it is a port number."""
+    m = _SCHEME.match(text)
+    if m is None:
+        return None
+    start = m.end()
+    user_end = start
+    while user_end < len(text) and text[user_end] not in ":@/?#":
+        user_end += 1
+    if user_end >= len(text) or text[user_end] != ":":
+        return None
+    at = text.rfind("@", user_end)
+    if at >= 0:
+        return user_end + 1, at
+    end = user_end + 1
+    while end < len(text) and text[end] not in "/?#":
+        end += 1
+    return None if text[user_end + 1:end].isdigit() else (user_end + 1, end)
+
+
+def _text(url) -> str:
+    if isinstance(url, bytes | bytearray):
+        return bytes(url).decode("utf-8", "replace")
+    return url if isinstance(url, str) else str(url)
+
+
+def _render(url, mask: str | None) -> str:
+    text = _text(url)
+    if _SCHEME.match(text) is None:  # journal:PATH, a path: no credentials
+        return text
+    out = None
+    if text[_SCHEME.match(text).end():].count("@") <= 1:  # several '@': SQLAlchemy takes the first, leaving
+        try:                                                # the rest of the password in the host
+            from sqlalchemy.engine import make_url
+
+            u = make_url(text)
+            if u.password is None:
+                out = text
+            elif mask is None:
+                out = u._replace(password=None).render_as_string(hide_password=False)  # set() keeps a None
+            else:
+                out = u.render_as_string(hide_password=True)  # its mask is MASK
+        except Exception:  # not a URL SQLAlchemy reads: masked by hand below
+            out = None
+    if out is None:
+        out = text
+        span = _own_password_span(text)
+        if span is not None:
+            a, b = span
+            out = text[:a - 1] + text[b:] if mask is None else text[:a] + mask + text[b:]
+    if mask is None:  # a password given as a query parameter (libpq takes one): left out
+        out = re.sub(r"(?i)([?&;])password=[^&#]*(&|$)", lambda m: m.group(1) if m.group(2) else "", out)
+        return out.rstrip("?&;")
+    return _QUERY_PASSWORD.sub(lambda m: m.group(1) + mask, out)
+
+
+def display_url(url) -> str:
+    """A storage URL as every message, log line, printed line and exported file shows it: its password masked
+    ('postgresql://tuner:***@host/db', as SQLAlchemy's `make_url(url).render_as_string(hide_password=True)`
+    does), a `password=` query parameter too. URLs without credentials come back unchanged.
+
+    Parameters
+    ----------
+    url : str
+        Any storage URL (journal:PATH, sqlite:///PATH, postgresql://...), or anything else: URLs SQLAlchemy
+        cannot parse are masked by hand from after 'user:' to the last '@'.
+
+    Returns
+    -------
+    str
+        The URL without its password. Never raises.
+    """
+    try:
+        return _render(url, MASK)
+    except Exception:  # whatever it is, no message may fail on it, nor show it
+        return "<storage URL>"
+
+
+def url_without_password(url) -> str:
+    """The URL with its password left out: what a client command (optuna-dashboard, `optuna`) is given, libpq then
+    taking the password from PGPASSWORD, ~/.pgpass or a service file.
+
+    Parameters
+    ----------
+    url : str
+        Any storage URL, or anything else.
+
+    Returns
+    -------
+    str
+        'postgresql://tuner@host/db' for 'postgresql://tuner:PASSWORD@host/db' (a `password=` query parameter left
+        out too); a URL without a password unchanged. Never raises.
+    """
+    try:
+        return _render(url, None)
+    except Exception:
+        return "<storage URL>"
+
+
+def has_password(url) -> bool:
+    """Whether a URL holds a password.
+
+    Parameters
+    ----------
+    url : str
+        Any storage URL, or anything else.
+
+    Returns
+    -------
+    bool
+        True when `display_url` masks something (the user part's password or a `password=` query parameter).
+        Never raises.
+    """
+    try:
+        return display_url(url) != _text(url)
+    except Exception:
+        return True
+
+
+def _secrets(url) -> list[str]:
+    """The password of a URL in every form a message may quote it in (as written, percent-decoded, repr'd)."""
+    text = _text(url)
+    found = set()
+    span = _own_password_span(text)
+    if span is not None:  # and its pieces: a reader that stops at the first '@' puts the rest into the host
+        found.add(text[span[0]:span[1]])
+        found.update(re.split(r"[@/:?#]", text[span[0]:span[1]]))
+    with contextlib.suppress(Exception):
+        from sqlalchemy.engine import make_url
+
+        pw = make_url(text).password
+        if pw:
+            found.add(str(pw))
+    found.update(m.group(0).split("=", 1)[1] for m in _QUERY_PASSWORD.finditer(text))
+    found |= {unquote(s) for s in found}
+    found |= {repr(s)[1:-1] for s in found}  # as a repr() quotes it
+    return sorted((s for s in found if len(s) >= 3), key=len, reverse=True)  # shorter: not told from text
+
+
+def hide_password(text: str, url) -> str:
+    """A message about a storage (a driver's error, which may quote the URL or its password) safe to show.
+
+    Parameters
+    ----------
+    text : str
+        The message.
+    url : str
+        The storage URL it is about.
+
+    Returns
+    -------
+    str
+        `text` with the URL as `display_url` shows it and the password (as written, percent-decoded, as repr()
+        quotes it, and its pieces of 3 characters or more) masked wherever else it appears. Never raises.
+    """
+    try:
+        text = str(text)
+        raw = _text(url)
+        if raw:
+            text = text.replace(raw, display_url(raw))
+        for s in _secrets(raw):
+            text = text.replace(s, MASK)
+        return text
+    except Exception:
+        return "<message withheld: it may hold a password>"

@@ -18,6 +18,7 @@ from model.errors import InputError
 
 from .gains_io import GainsFile
 from .space import params_to_gains
+from .storage import display_url
 
 SAMPLERS = ("tpe", "cmaes", "random", "nsga2")
 CONSTRAINT_AWARE = ("tpe", "nsga2")  # CMA-ES and random sample blind to constraints
@@ -110,7 +111,7 @@ def export(
         "value": float(sum(trial.values)),
         "per_scenario": {int(s): float(trial.user_attrs[f"value_s{s}"]) for s in problem.scenarios},
         "study": study.study_name,
-        "storage": storage_url,
+        "storage": display_url(storage_url),  # the file is shared and committed: never the password
         "trial": int(trial.number),
         "trials_complete": counts(study)["complete"],
         "meets_requirements": bool(feasible),
