@@ -66,6 +66,7 @@ class RunDefaults:
 
 
 RUN = RunDefaults()
+CREATION_WAIT = 2.0  # s: at most this long for a new study's config (_open_or_create)
 
 
 def _run(flag: str | None, **kwargs) -> dict:
@@ -236,7 +237,9 @@ def _open_or_create(cfg: SearchConfig, storage, name: str) -> tuple[optuna.Study
             study.set_user_attr("config", cc)
             study.set_user_attr("sampler", cfg.sampler_name)
             return study, 0
-    deadline, pause = time.monotonic() + cfg.grace, 0.01
+    # its creator writes the baseline and config right after the study: a few ms, not --grace (a creator killed
+    # in between must not hold every later run for --grace s)
+    deadline, pause = time.monotonic() + min(cfg.grace, CREATION_WAIT), 0.01
     while (old := study.user_attrs.get("config")) is None and time.monotonic() < deadline:
         ts = study.get_trials(deepcopy=False)
         if len(ts) > 1 or any(t.state != TrialState.WAITING for t in ts):
@@ -403,7 +406,9 @@ def execute(cfg: SearchConfig, stop: GracefulStop, log: Callable[[str], None], c
                                  names=("trials",))
         storage = open_storage(cfg.storage)
     study, n_existing = _open_or_create(cfg, storage, name)
-    n_run = cfg.trials if cfg.total is None else max(0, cfg.total - n_existing)
+    # an enqueued (WAITING) trial, the baseline of a study whose creator died, is run by one of the slots
+    waiting = len(study.get_trials(deepcopy=False, states=(TrialState.WAITING,)))
+    n_run = cfg.trials if cfg.total is None else max(0, cfg.total - n_existing + waiting)
     spec = RunSpec(cfg.storage, name, obj, cfg.sampler_name, cfg.seed, n_existing, cfg.problem.multi_objective,
                    run_id=uuid.uuid4().hex[:12], heartbeat=cfg.heartbeat, grace=cfg.grace,
                    n_params=3 * len(SPACES[cfg.controller]))
@@ -449,20 +454,22 @@ def execute(cfg: SearchConfig, stop: GracefulStop, log: Callable[[str], None], c
         used[0] += 1
         return True
 
-    interrupted = False
-    if n_run and cfg.workers > 1:
-        interrupted = run_parallel(spec, n_run, cfg.workers, search_timeout, stop, progress)
-        reap_stale(study, storage, spec.grace, run_id=spec.run_id)  # the workers are gone
-        missing = n_run - trials_of_run(study, spec.run_id)
-        if missing > 0 and not interrupted and time.time() < deadline:
-            used[0] = n_run - missing  # slots a dead worker claimed but never used
+    try:  # the bar is closed whatever happens: an error's line must not land on the bar's
+        interrupted = False
+        if n_run and cfg.workers > 1:
+            interrupted = run_parallel(spec, n_run, cfg.workers, search_timeout, stop, progress)
+            reap_stale(study, storage, spec.grace, run_id=spec.run_id)  # the workers are gone
+            missing = n_run - trials_of_run(study, spec.run_id)
+            if missing > 0 and not interrupted and time.time() < deadline:
+                used[0] = n_run - missing  # slots a dead worker claimed but never used
+                interrupted = run_trials(study, storage, spec, claim, stop, progress, callbacks)
+        elif n_run:
             interrupted = run_trials(study, storage, spec, claim, stop, progress, callbacks)
-    elif n_run:
-        interrupted = run_trials(study, storage, spec, claim, stop, progress, callbacks)
-    if shared:
-        reap_stale(study, storage, spec.grace, run_id=spec.run_id)
-    if bar is not None:
-        bar.close()
+        if shared:
+            reap_stale(study, storage, spec.grace, run_id=spec.run_id)
+    finally:
+        if bar is not None:
+            bar.close()
     wall = time.perf_counter() - t0
     interrupted = interrupted or stop.requested
     # after the search, before the best is chosen, so that the export picks a better refined trial

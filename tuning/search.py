@@ -117,7 +117,11 @@ def run_search(cfg: SearchConfig, log: Callable[[str], None] = print, restore_si
             path = None
             if res.exported is not None:
                 # the replay decides too: gains the 1 ms replay finds violating never take the asked name
-                path = res.save(export_path if res.feasible else infeasible_path(export_path))
+                target = export_path if res.feasible else infeasible_path(export_path)
+                try:
+                    path = res.save(target)
+                except OSError as exc:  # a full disk: the write names no file, say which
+                    raise OSError(exc.errno, exc.strerror, str(target)) from None
     return SearchResult(res.study, res.objective, res.best_trial, res.least_violating, path,
                         res.verdict_rows, res.interrupted, res.aborted, res.wall, res.n_run, cfg, res.refine_wall,
                         res.refine_budget, res)

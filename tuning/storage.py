@@ -304,9 +304,11 @@ class JournalFile(JournalFileBackend):
                     view = memoryview(data)
                     while view:
                         view = view[os.write(fd, view):]
-                except BaseException:
+                except BaseException as exc:
                     with contextlib.suppress(OSError):  # a full disk: no half record stays behind
                         os.ftruncate(fd, size)
+                    if isinstance(exc, OSError) and exc.filename is None:  # os.write names no file: say which
+                        raise OSError(exc.errno, exc.strerror, self._file_path) from None
                     raise
             finally:
                 os.close(fd)

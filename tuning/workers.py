@@ -3,12 +3,25 @@
 - Exact totals: every worker claims a trial slot from one shared counter before it
   asks Optuna for a trial, so `--trials N` is exact over all workers (Optuna's
   MaxTrialsCallback would overshoot by up to N - 1).
-- Liveness: every trial records host, pid and this command's run id. On every shared
+- Liveness: every trial records host, pid and this command's run id (a new trial is born
+  with them, in one storage write: `_ask`). On every shared
   storage (journal, PostgreSQL, SQLite) a thread here writes a `heartbeat` time into
   the trial's user attributes, and every worker, before each trial, marks FAIL the
   RUNNING trials whose heartbeat is older than the grace period. Trials run through
   Optuna's ask and tell (no logging, no warnings filters), so Optuna's own RDB
   heartbeat, which lives in its optimize loop, is not used.
+- A dead process is not waited for: a RUNNING trial whose `host` is this host and
+  whose `pid` is gone (or a zombie, or a new process under a reused pid: its start
+  time, recorded in the trial's `proc` attribute, differs) is marked FAIL at once,
+  not after the grace period (`process_gone`). Trials of the reaping run itself keep
+  the two paths above (heartbeat, then the run's exit).
+- A worker dies with its command: on Linux the kernel kills it when the command
+  dies (prctl PR_SET_PDEATHSIG, SIGKILL: as a kill of the whole process group
+  would); elsewhere it stops before its next trial once its parent is gone. Its
+  running trial is left RUNNING, for the next run's reaper (dead pid: at once).
+- A worker that fails (a full disk, a storage error, a bug) prints nothing: its
+  error goes to the command, which raises it once all workers have stopped (one
+  line, as every error of the command).
 - The final step of the command marks FAIL this run's trials still RUNNING (its
   workers are all gone by then) and runs any slots a dead worker never used.
 """
@@ -16,8 +29,11 @@
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import multiprocessing as mp
 import os
+import pickle
+import signal
 import socket
 import sys
 import threading
@@ -30,7 +46,7 @@ import optuna
 from optuna.storages import BaseStorage, RDBStorage
 from optuna.trial import TrialState
 
-from model.errors import RunWarning, one_line_warning
+from model.errors import RunError, RunWarning, one_line_warning
 
 from .objective import Objective, TrialFailed
 from .storage import open_storage
@@ -74,6 +90,58 @@ def open_study(spec: RunSpec, worker: int = 0, storage: BaseStorage | None = Non
     return optuna.load_study(study_name=spec.study_name, storage=storage, sampler=sampler), storage
 
 
+EXITED_PREFIX = "its worker exited"  # the reasons of a trial whose worker is known to be gone
+EXITED = f"{EXITED_PREFIX} before finishing it"
+HEARTBEAT_PREFIX = "no heartbeat"
+_PR_SET_PDEATHSIG = 1  # prctl(2)
+
+
+def process_identity() -> str | None:
+    """What tells this process from a later one under the same pid: `<boot id>/<pid namespace>/<start time>`
+    (Linux: /proc; the start in clock ticks since boot). None where /proc does not say: then only the pid is
+    compared, and a pid reused since the worker died is taken for it alive (its trial waits for the grace
+    period, as before)."""
+    try:
+        with open("/proc/sys/kernel/random/boot_id") as f:
+            boot = f.read().strip()
+        return f"{boot}/{os.readlink('/proc/self/ns/pid')}/{_stat(os.getpid())[19]}"
+    except (OSError, IndexError):
+        return None
+
+
+def _stat(pid: int) -> list[str]:
+    """Fields of /proc/<pid>/stat from the state on (the name, in parentheses, may hold spaces)."""
+    with open(f"/proc/{pid}/stat") as f:
+        return f.read().rsplit(")", 1)[1].split()
+
+
+def process_gone(pid, identity: str | None = None) -> bool:
+    """Whether process `pid` of this host is certainly gone: no such process, a zombie, or another process
+    under the same pid (its start time differs from the one in `identity`, what `process_identity` gave the
+    worker). False when unsure: an identity from another boot or pid namespace (another machine or container
+    under the same host name, or a reboot: left to the heartbeat), a process of another user, no pid. Without an
+    identity (an earlier version's trial, or no /proc) only the pid is looked up."""
+    if not isinstance(pid, int) or isinstance(pid, bool) or pid <= 0:
+        return False
+    if identity is not None:
+        mine = process_identity()
+        if mine is None or identity.count("/") < 2 or identity.rsplit("/", 1)[0] != mine.rsplit("/", 1)[0]:
+            return False  # not provably this kernel and pid namespace: its pids are not ours to look up
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    except OSError:  # PermissionError: alive, another user's
+        return False
+    try:
+        fields = _stat(pid)
+    except (OSError, IndexError):
+        return False  # no /proc (not Linux): it answered the signal, so it lives
+    if fields[0] in ("Z", "X"):  # a zombie: dead, its parent has not collected it yet
+        return True
+    return identity is not None and fields[19] != identity.rsplit("/", 1)[1]  # the pid was reused
+
+
 def _fail(storage: BaseStorage, study_id: int, t: optuna.trial.FrozenTrial, reason: str) -> bool:
     """Mark another process's trial FAIL with its reason (Optuna's Study has no public call for a trial
     it did not start, its storage has)."""
@@ -85,20 +153,45 @@ def _fail(storage: BaseStorage, study_id: int, t: optuna.trial.FrozenTrial, reas
         return False
 
 
-def reap_stale(study: optuna.Study, storage: BaseStorage, grace: float, run_id: str | None = None) -> int:
-    """Mark FAIL the RUNNING trials whose worker stopped beating more than `grace` s ago,
-    and (with run_id) every RUNNING trial of that run, whose workers have all exited.
-    `storage` is the one the study was opened on (not the wrapper Optuna keeps inside the study).
-    A trial without the `heartbeat` attribute is judged by its start, except an RDB trial without this tool's
-    `run_id`: an earlier version's, which beat through Optuna's own heartbeat table and is left to it."""
+def reap_stale(study: optuna.Study, storage: BaseStorage, grace: float, run_id: str | None = None, *,
+               live_run: str | None = None) -> int:
+    """Mark FAIL the RUNNING trials whose worker is dead.
+
+    Parameters
+    ----------
+    study : optuna.Study
+        The study.
+    storage : BaseStorage
+        The storage the study was opened on (not the wrapper Optuna keeps inside the study).
+    grace : float
+        s without a heartbeat before a trial counts as dead. A trial without the `heartbeat` attribute is judged
+        by its start, except an RDB trial without this tool's `run_id`: an earlier version's, which beat through
+        Optuna's own heartbeat table and is left to it.
+    run_id : str, optional
+        A run whose workers have all exited: every RUNNING trial of that run is marked FAIL.
+    live_run : str, optional
+        The run the caller belongs to, whose trials are judged by their heartbeat only (the run reaps them
+        itself when its workers have exited). Any other trial of a process of this host that is gone
+        (`process_gone`) is marked FAIL at once, without waiting for `grace`.
+
+    Returns
+    -------
+    int
+        How many trials were marked FAIL.
+    """
     rdb = isinstance(storage, RDBStorage)
     study_id = storage.get_study_id_from_name(study.study_name)
     n = 0
     now = time.time()
+    host = socket.gethostname()
     for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
         ua = t.user_attrs
         if run_id is not None and ua.get("run_id") == run_id:
-            n += _fail(storage, study_id, t, "its worker exited before finishing it")
+            n += _fail(storage, study_id, t, EXITED)
+            continue
+        if (live_run is None or ua.get("run_id") != live_run) and ua.get("host") == host \
+                and process_gone(ua.get("pid"), ua.get("proc")):  # no need to wait for its heartbeat to age
+            n += _fail(storage, study_id, t, f"{EXITED_PREFIX}: process {ua.get('pid')} on {host} is gone")
             continue
         beat = ua.get("heartbeat")
         if beat is None:  # not beaten yet (just asked), or on an RDB storage an earlier version's trial
@@ -107,7 +200,8 @@ def reap_stale(study: optuna.Study, storage: BaseStorage, grace: float, run_id: 
         else:
             stale = now - float(beat) > grace
         if stale:
-            n += _fail(storage, study_id, t, f"no heartbeat for {grace:g} s from {ua.get('host')}:{ua.get('pid')}")
+            n += _fail(storage, study_id, t,
+                       f"{HEARTBEAT_PREFIX} for {grace:g} s from {ua.get('host')}:{ua.get('pid')}")
     return n
 
 
@@ -153,12 +247,16 @@ def run_trials(study: optuna.Study, storage: BaseStorage, spec: RunSpec, claim: 
     obj = spec.objective
     beats = spec.storage_url is not None  # an in-memory study has no other process to tell that it lives
     host, pid = socket.gethostname(), os.getpid()
+    ident = (("proc", process_identity()),) if beats else ()  # tells a reused pid from this process (reap_stale)
+
+    attrs = {k: v for k, v in (("run_id", spec.run_id), ("host", host), ("pid", pid), *ident) if v is not None}
 
     def one_trial() -> None:
-        trial = study.ask()
+        trial = _ask(study, storage, attrs) if beats else study.ask()
         number = trial.number
-        for k, v in (("run_id", spec.run_id), ("host", host), ("pid", pid)):
-            trial.set_user_attr(k, v)
+        for k, v in attrs.items():
+            if trial.user_attrs.get(k) != v:
+                trial.set_user_attr(k, v)
         try:
             with Heartbeat(trial, spec.heartbeat) if beats else contextlib.nullcontext():
                 values = obj(trial, spec.multi_objective, guard=stop.simulating())
@@ -183,7 +281,7 @@ def run_trials(study: optuna.Study, storage: BaseStorage, spec: RunSpec, claim: 
     try:
         while not stop.requested:
             if beats:
-                reap_stale(study, storage, spec.grace)
+                reap_stale(study, storage, spec.grace, live_run=spec.run_id)
             if not claim():
                 break
             one_trial()
@@ -191,6 +289,21 @@ def run_trials(study: optuna.Study, storage: BaseStorage, spec: RunSpec, claim: 
     except KeyboardInterrupt:
         return True
     return stop.requested
+
+
+def _ask(study: optuna.Study, storage: BaseStorage, attrs: dict) -> optuna.Trial:
+    """study.ask(), but a new trial is born RUNNING with `attrs` (who runs it) in one storage write, so that a
+    worker killed at any moment leaves no RUNNING trial that does not say whose it is (ask writes the trial,
+    then each attribute). An enqueued trial (the baseline) is taken by ask as Optuna does: its attributes follow."""
+    if study.get_trials(deepcopy=False, states=(TrialState.WAITING,)):
+        return study.ask()
+    study.add_trial(optuna.trial.create_trial(state=TrialState.RUNNING, user_attrs=attrs))
+    mine = [t for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,))
+            if all(t.user_attrs.get(k) == v for k, v in attrs.items())]
+    number = max(t.number for t in mine)
+    trial_id = storage.get_trial_id_from_study_id_trial_number(storage.get_study_id_from_name(study.study_name),
+                                                               number)
+    return optuna.Trial(study, trial_id)  # as ask builds it
 
 
 @contextlib.contextmanager
@@ -238,57 +351,107 @@ def was_reaped(study: optuna.Study, number: int | None) -> bool:
     t = next((t for t in study.get_trials(deepcopy=False) if t.number == number), None)
     reason = (t.user_attrs.get("fail_reason") or "") if t is not None else ""
     # only the reaper's reasons: a FAIL that Optuna set for an error of the objective is not a reaped trial
-    return t is not None and t.state == TrialState.FAIL and reason.startswith(("no heartbeat", "its worker exited"))
+    return t is not None and t.state == TrialState.FAIL and reason.startswith((HEARTBEAT_PREFIX, EXITED_PREFIX))
 
 
-def _worker(spec: RunSpec, index: int, counter, limit: int, deadline: float, halt, done) -> None:
+def _die_with_parent(parent: int) -> None:
+    """Linux: have the kernel SIGKILL this worker when its parent dies (prctl PR_SET_PDEATHSIG), as a kill of the
+    whole process group would, mid-write or not: the journal's torn-tail repair and the reaper are made for
+    that. A parent already gone before the call: exit now."""
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(OSError, AttributeError):
+            ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
+    if os.getppid() != parent:
+        os._exit(1)
+
+
+def _portable(exc: BaseException) -> bytes:
+    """A worker's error as the command can raise it again: the exception itself when it survives pickling
+    (an OSError keeps its errno and file), else a RunError with its type and message."""
+    with contextlib.suppress(Exception):
+        blob = pickle.dumps(exc)
+        if type(pickle.loads(blob)) is type(exc):
+            return blob
+    return pickle.dumps(RunError(f"{exc.__class__.__name__}: {exc}"))
+
+
+def _worker(spec: RunSpec, index: int, counter, limit: int, deadline: float, halt, done, errors,
+            parent: int) -> None:
+    _die_with_parent(parent)
     optuna.logging.set_verbosity(optuna.logging.ERROR)
     warnings.showwarning = one_line_warning  # a child process: its warnings are lines on stderr, as the command's
     stop = GracefulStop(restore=False, quiet=True)
-    with stop:
-        study, storage = open_study(spec, index)
-        obj = spec.objective  # arrives with the parent's baseline limits, without integrators
-        obj.baseline()
-        obj.prepare()  # each process builds (or loads from the JIT cache) its own integrators
+    try:
+        with stop:
+            study, storage = open_study(spec, index)
+            obj = spec.objective  # arrives with the parent's baseline limits, without integrators
+            obj.baseline()
+            obj.prepare()  # each process builds (or loads from the JIT cache) its own integrators
 
-        def claim() -> bool:
-            if halt.is_set() or time.time() > deadline:
-                return False
-            with counter.get_lock():
-                if counter.value >= limit:
+            def claim() -> bool:
+                if halt.is_set() or time.time() > deadline:
                     return False
-                counter.value += 1
-                return True
+                if os.getppid() != parent:  # the command died (where no PDEATHSIG killed us): no new trial
+                    stop.request()
+                    return False
+                with counter.get_lock():
+                    if counter.value >= limit:
+                        return False
+                    counter.value += 1
+                    return True
 
-        def on_done() -> None:
-            with done.get_lock():
-                done.value += 1
+            def on_done() -> None:
+                with done.get_lock():
+                    done.value += 1
 
-        run_trials(study, storage, spec, claim, stop, on_done)
+            run_trials(study, storage, spec, claim, stop, on_done)
+    except Exception as exc:  # said once, by the command (a traceback per worker would bury it)
+        errors.put(_portable(exc))
+        sys.exit(1)
 
 
 def run_parallel(spec: RunSpec, n_trials: int, workers: int, timeout: float | None, stop: GracefulStop,
                  progress: Callable[[int], None]) -> bool:
-    """N worker processes on the study; returns True when interrupted."""
+    """N worker processes on the study; returns True when interrupted.
+
+    Raises
+    ------
+    Exception
+        The first error a worker stopped on (a full disk, a storage that failed, a bug), once every worker has
+        stopped: the others are halted after their running trial. A worker killed by a signal raises nothing:
+        the command reaps its trial and runs its slots.
+    """
     ctx = mp.get_context(start_method())
     counter, done = ctx.Value("i", 0), ctx.Value("i", 0)
     halt = ctx.Event()
+    errors = ctx.SimpleQueue()
     deadline = time.time() + timeout if timeout else float("inf")
-    procs = [ctx.Process(target=_worker, args=(spec, i, counter, n_trials, deadline, halt, done), daemon=False)
+    procs = [ctx.Process(target=_worker, args=(spec, i, counter, n_trials, deadline, halt, done, errors,
+                                               os.getpid()), daemon=False)
              for i in range(workers)]
     for p in procs:
         p.start()
-    seen = 0
+    seen, failures = 0, []
+
+    def collect() -> None:
+        while not errors.empty():
+            failures.append(pickle.loads(errors.get()))
+            halt.set()  # the others stop after their running trial
+
     while any(p.is_alive() for p in procs):
         if stop.requested:
             halt.set()
         for p in procs:
             p.join(timeout=0.2)
+        collect()
         if done.value > seen:
             progress(done.value - seen)
             seen = done.value
+    collect()
     if done.value > seen:
         progress(done.value - seen)
+    if failures:
+        raise failures[0]
     return stop.requested
 
 
