@@ -20,6 +20,7 @@ import json
 import multiprocessing as mp
 import os
 import shlex
+import signal
 import subprocess
 import sys
 import textwrap
@@ -486,3 +487,33 @@ def test_client_commands_work_in_optunas_own_clients(tmp_path, cli_env):
     with contextlib.chdir(tmp_path):
         assert ts.client_commands("sqlite:///t.db", "s")[0] == f"optuna-dashboard {db}"
     assert ts.client_commands("postgresql://u@h/d", "s")[0] == "optuna-dashboard postgresql://u@h/d"
+
+
+@posix_only
+def test_a_lock_left_by_a_killed_writer_of_the_tool_is_taken_over_at_once(tmp_path):
+    """A writer of the tool SIGKILLed while it holds the journal's lock leaves `<log>.lock` behind (its flock goes
+    with it). The next writer of the tool knows that lock file for its dead maker's (the record in `<log>.flock`)
+    and takes it over at once, with no grace period: with grace_period=None it would otherwise wait for ever."""
+    log = tmp_path / "j.log"
+    fill(f"journal:{log}", "a", 1)
+    code = ("import os, signal, sys; import tuning.storage as ts; "
+            f"lock = ts.JournalLock({str(log)!r}); lock.acquire(); print('held', flush=True); "
+            "os.kill(os.getpid(), signal.SIGKILL)")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.stdout.strip() == "held" and r.returncode == -signal.SIGKILL
+    assert os.path.islink(str(log) + ".lock")  # left behind
+    got = threading.Event()
+
+    def take() -> None:
+        with warnings.catch_warnings(record=True) as seen:
+            warnings.simplefilter("always")
+            with ts.JournalLock(log, grace_period=None):
+                got.set()
+        take.said = run_warnings(seen)
+
+    t = threading.Thread(target=take, daemon=True)
+    t.start()
+    t.join(120)  # a hang guard, not a speed bound: without the record this waits for ever
+    assert got.is_set(), "the dead writer's lock was not taken over"
+    assert any("died holding it" in m for m in take.said)
+    assert not os.path.lexists(str(log) + ".lock")

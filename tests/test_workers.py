@@ -255,7 +255,7 @@ def test_workers_exact_total_postgres(tmp_path, cli_env, workers):
 
 @needs_pg
 def test_sigkill_worker_postgres_heartbeat(tmp_path, cli_env):
-    run_sigkill(PG, tmp_path, cli_env)
+    run_sigkill(PG, tmp_path, cli_env, n=30)  # each trial writes about 35 records to the server
 
 
 def test_derived_seeds_differ_per_worker_and_are_the_same_in_every_process(cli_env):

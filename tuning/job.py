@@ -406,9 +406,11 @@ def execute(cfg: SearchConfig, stop: GracefulStop, log: Callable[[str], None], c
                                  names=("trials",))
         storage = open_storage(cfg.storage)
     study, n_existing = _open_or_create(cfg, storage, name)
-    # an enqueued (WAITING) trial, the baseline of a study whose creator died, is run by one of the slots
-    waiting = len(study.get_trials(deepcopy=False, states=(TrialState.WAITING,)))
-    n_run = cfg.trials if cfg.total is None else max(0, cfg.total - n_existing + waiting)
+    # --total counts what the study holds; an enqueued (WAITING) trial, such as the baseline of a new study or of
+    # one whose creator died, is run by one of the slots without adding a trial
+    held = study.get_trials(deepcopy=False)
+    waiting = sum(t.state == TrialState.WAITING for t in held)
+    n_run = cfg.trials if cfg.total is None else max(0, cfg.total - len(held) + waiting)
     spec = RunSpec(cfg.storage, name, obj, cfg.sampler_name, cfg.seed, n_existing, cfg.problem.multi_objective,
                    run_id=uuid.uuid4().hex[:12], heartbeat=cfg.heartbeat, grace=cfg.grace,
                    n_params=3 * len(SPACES[cfg.controller]))

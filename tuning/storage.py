@@ -171,18 +171,53 @@ class JournalLock:
                 os.close(fd)
                 raise
             self._fd = fd
+            self._take_over_a_dead_writers_lock()
         try:
             self.optuna_lock.acquire()
         except BaseException:
             self._release_flock()
             raise
+        self._record(self._lock_id())
         return True
 
     def release(self) -> None:
         try:
+            self._record(None)
             self.optuna_lock.release()
         finally:
             self._release_flock()
+
+    # A tool writer records the identity of the lock file it made in the flock file while it holds both. A later
+    # holder of the flock that finds that same lock file knows its maker is gone (its flock was freed with its
+    # process, and a live writer holds the flock as long as the lock file): it removes it at once instead of
+    # waiting the grace period. A stock writer's lock file is another file: it is waited for as before.
+    def _lock_id(self) -> str | None:
+        try:
+            st = os.lstat(self.optuna_lock._lock_file)
+        except OSError:
+            return None
+        return f"{st.st_ino} {st.st_mtime_ns}"
+
+    def _record(self, lock_id: str | None) -> None:
+        if self._fd is None:
+            return
+        with contextlib.suppress(OSError):  # a record is a shortcut, never needed for safety
+            os.ftruncate(self._fd, 0)
+            if lock_id:
+                os.pwrite(self._fd, lock_id.encode(), 0)
+
+    def _take_over_a_dead_writers_lock(self) -> None:
+        try:
+            recorded = os.pread(self._fd, 64, 0).decode(errors="replace").strip()
+        except OSError:
+            return
+        if recorded and recorded == self._lock_id():
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(self.optuna_lock._lock_file)
+            _warn(f"{self.optuna_lock._lock_file} was left by a writer of this tool that died holding it: taken "
+                  "over")
+        if recorded:
+            self._record(None)
 
     def _release_flock(self) -> None:
         fd, self._fd = self._fd, None
