@@ -247,11 +247,17 @@ def c_compiler_available() -> bool:
 _CLONE_FS = 0x00000200  # unshare(2): this thread's cwd, root and umask no longer shared with the process
 
 
+_LIBC: list = []  # ctypes' handle of the C library, loaded on the first build
+_SHARED_CWD_LOCK = threading.Lock()  # where a thread cannot have its own folder: one build at a time
+
+
 def _own_cwd() -> bool:
-    """Give the calling thread a working folder of its own (Linux); False where that is not possible."""
+    """Give the calling thread a working folder of its own (Linux); False where that is not possible (another
+    system, or a container whose seccomp profile refuses unshare)."""
     try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        return libc.unshare(_CLONE_FS) == 0
+        if not _LIBC:
+            _LIBC.append(ctypes.CDLL(None, use_errno=True))
+        return _LIBC[0].unshare(_CLONE_FS) == 0
     except (OSError, AttributeError):
         return False
 
@@ -263,7 +269,8 @@ def in_folder(folder: str | os.PathLike, fn, *args, **kwargs):
     CasADi writes an integrator's generated C source (jit_tmp.c) into the current folder whatever its JIT folder
     option says, and so do the derivative integrators it builds for a Jacobian or sensitivities. The call runs in
     a short-lived thread whose working folder is its own (unshare CLONE_FS); its result or exception is the
-    caller's. Where a thread cannot have its own folder (not Linux), the process changes folder for the call.
+    caller's. Where a thread cannot have its own folder (not Linux, or unshare refused), the process changes folder
+    for the call, one such call at a time, and a JitWarning says so once.
 
     Returns
     -------
@@ -286,7 +293,9 @@ def in_folder(folder: str | os.PathLike, fn, *args, **kwargs):
     t.start()
     t.join()
     if out.get("shared"):
-        with contextlib.chdir(folder):
+        _warn_once("cwd", "this system gives no thread a working folder of its own (unshare(CLONE_FS)): the JIT "
+                          "build changes the process's working folder while it runs, one build at a time")
+        with _SHARED_CWD_LOCK, contextlib.chdir(folder):
             return fn(*args, **kwargs)
     if "error" in out:
         raise out["error"]

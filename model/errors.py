@@ -12,11 +12,16 @@ import re
 from collections.abc import Mapping
 
 
+# what str.splitlines splits on, written as escapes: an error is one line whatever a user's value holds
+_ONE_LINE = str.maketrans({c: c.encode("unicode_escape").decode() for c in
+                           "\n\r\x0b\x0c\x1c\x1d\x1e\x85\u2028\u2029"})
+
+
 class _Named:
     """An error whose message names fields or arguments (`names`), which a command can say in its own terms."""
 
     def __init__(self, message: str = "", names: tuple[str, ...] = ()) -> None:
-        super().__init__(message)
+        super().__init__(str(message).translate(_ONE_LINE))  # a value quoted in it (a path) cannot break the line
         self.names = tuple(names)
 
     def in_terms(self, terms: Mapping[str, str]) -> str:

@@ -13,6 +13,7 @@ states, how to step them. docs/codegen.md says how it is checked and what a call
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import datetime
 import math
@@ -34,7 +35,7 @@ import numpy as np
 from controllers import CONTROLLERS, Controller, Gains, get_controller
 from model import DeltaParams, DeltaRobot
 from model.errors import InputError
-from model.params import write_text_atomic
+from model.params import new_file_mode
 from model.robot import SINGULAR_COND
 from model.trajectories import DEFAULT_TRAJECTORY, check_trajectory, make_reference
 from tuning.cli import ArgumentParser, controller_arg, run_cli
@@ -636,7 +637,7 @@ int main(void) {{
 
 def generate(spec: LawSpec, out: str | os.PathLike[str], reference_input: bool = False,
              gains_input: bool = False, command: str | None = None) -> dict[str, Path]:
-    """Write out/<name>.c, out/<name>.h and the example out/<name minus _law>_main.c (each atomically).
+    """Write out/<name>.c, out/<name>.h and the example out/<name minus _law>_main.c (all three or none).
 
     Parameters
     ----------
@@ -675,9 +676,26 @@ def generate(spec: LawSpec, out: str | os.PathLike[str], reference_input: bool =
         + "#endif /* " + spec.name.upper() + "_H */\n"
     c_text = f"/* {spec.name}: see {spec.name}.h (inputs, outputs, units, gains, model). */\n" + c_text
     paths = {"c": out / f"{spec.name}.c", "h": out / f"{spec.name}.h", "main": out / main_file(spec)}
-    write_text_atomic(paths["h"], h_text)
-    write_text_atomic(paths["c"], c_text)
-    write_text_atomic(paths["main"], main_source(spec, f, law, reference_input, gains_input))
+    texts = {"h": h_text, "c": c_text, "main": main_source(spec, f, law, reference_input, gains_input)}
+    # all three or none: each is written beside its place first, and only then are they moved into place (a full
+    # disk on the second must not leave a new header beside an old source)
+    out.mkdir(parents=True, exist_ok=True)
+    staged: dict[str, Path] = {}
+    try:
+        for key, text in texts.items():
+            fd, tmp = tempfile.mkstemp(dir=out, prefix=f".{paths[key].name}.", suffix=".tmp")
+            staged[key] = Path(tmp)
+            os.fchmod(fd, new_file_mode())  # mkstemp makes it 0600
+            with os.fdopen(fd, "w") as fh:
+                fh.write(text)
+                fh.flush()
+                os.fsync(fh.fileno())
+        for key, tmp in staged.items():
+            os.replace(tmp, paths[key])
+    finally:
+        for tmp in staged.values():
+            with contextlib.suppress(FileNotFoundError):
+                tmp.unlink()
     return paths
 
 

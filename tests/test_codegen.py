@@ -371,3 +371,25 @@ def test_the_timing_harness_of_studies_bench_builds_and_times_in_c(tmp_path):
     assert r["flags"] == " ".join(codegen.CC_FLAGS)
     assert 0 < r["median_us"] <= r["p99_us"] and r["timer_us"] >= 0
     assert r["share_of_1ms"] == pytest.approx(r["median_us"] / 1e3)
+
+
+def test_a_write_that_fails_leaves_the_previous_set_whole(tmp_path, monkeypatch):
+    """The three files are staged beside their places and moved in only when all are written: a write failing on
+    the last (a full disk) leaves the previous header, source and example as they were, and no temporary file."""
+    out = tmp_path / "law"
+    assert codegen.main(["--controller", "pd", "--out", str(out)]) == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    real = codegen.os.fdopen
+    calls = []
+
+    def failing(fd, *a, **kw):
+        calls.append(fd)
+        if len(calls) == 3:  # the example, written last
+            codegen.os.close(fd)
+            raise OSError(28, "No space left on device")
+        return real(fd, *a, **kw)
+
+    monkeypatch.setattr(codegen.os, "fdopen", failing)
+    with pytest.raises(OSError):
+        codegen.generate(codegen.LawSpec.default("pd"), out, gains_input=True)  # another text: would show
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before

@@ -30,7 +30,6 @@ FEW = settings(max_examples=40, deadline=None, suppress_health_check=[HealthChec
 
 PARAM_NAMES = ["g", "m1", "m2", "mp", "R", "r", "L1", "L2", "I_ly", "m_load"]
 GAIN_NAMES = sorted({f for c in CONTROLLERS.values() for f in (*c.gains_cls.diagonal, *c.gains_cls.scalars)})
-LINE_BREAKS = "\n\r\x0b\x0c\x1c\x1d\x1e\x85\u2028\u2029"  # what str.splitlines splits on
 
 # -- values and documents -----------------------------------------------------------------------------------------
 numbers = st.one_of(
@@ -99,7 +98,7 @@ contents = st.one_of(
 )
 
 # -- paths -----------------------------------------------------------------------------------------------------------
-name_chars = st.characters(exclude_categories=(), exclude_characters="/" + LINE_BREAKS)  # lone surrogates included
+name_chars = st.characters(exclude_categories=(), exclude_characters="/")  # lone surrogates and line breaks included
 names = st.text(name_chars, min_size=1, max_size=16)
 odd_names = st.one_of(
     st.builds(lambda a, b: a + "\0" + b, st.text(name_chars, max_size=6), st.text(name_chars, max_size=6)),
@@ -244,7 +243,7 @@ tails = st.sampled_from(["", ".log", "/j.log", ".db", "/"])
 
 
 @FUZZ
-@given(prefix=prefixes, name=odd_names | st.text(st.characters(exclude_characters=LINE_BREAKS), max_size=20),
+@given(prefix=prefixes, name=odd_names | st.text(max_size=20),
        tail=tails, create=st.booleans())
 @example(prefix="journal:", name="a\0b", tail=".log", create=True)  # a NUL byte passed the probe of "."
 @example(prefix="", name="\ud800", tail=".log", create=True)  # ... and a lone surrogate
@@ -258,3 +257,13 @@ def test_the_storage_check_accepts_or_refuses_in_one_line(folder, prefix, name, 
         valid_or_one_line(check_storage, url, create, valid=type(None))
         assert sorted(os.listdir(".")) == before  # nothing created, no probe left behind
 
+
+
+@example(name="no\nsuch.yaml")
+@example(name="a\u2028b.yaml")
+@FEW
+@given(name=st.text(max_size=20))
+def test_a_path_with_a_line_break_still_gives_one_line(folder, name):
+    """A file name may hold a line break; the error that quotes it is still one line."""
+    with contextlib.chdir(folder):
+        valid_or_one_line(load_gains, name, valid=GainsFile)

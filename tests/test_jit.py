@@ -74,6 +74,7 @@ def test_cache_serves_a_second_build(tmp_path, monkeypatch):
     assert np.isfinite(loop.run(scenario=1, duration=1.0).cost())
 
 
+@pytest.mark.skipif(not dae.c_compiler_available(), reason="no C compiler: no JIT build, nothing to watch")
 def test_a_jit_build_leaves_every_threads_working_folder_alone(tmp_path, monkeypatch):
     """CasADi writes an integrator's C source (and its derivative integrators') into the working folder: the build
     runs where that is its own folder, so another thread of the caller never sees the working folder change, and
@@ -104,4 +105,39 @@ def test_a_jit_build_leaves_every_threads_working_folder_alone(tmp_path, monkeyp
         watcher.join()
     assert seen == {str(tmp_path)}
     assert list(tmp_path.iterdir()) == []
+    assert os.getcwd() == str(tmp_path)
+
+
+def test_where_a_thread_cannot_have_its_own_folder_builds_take_turns_and_say_so(tmp_path, monkeypatch):
+    """Without unshare(CLONE_FS) (another system, a container that refuses it) the process changes folder for a
+    build: one build at a time, so two threads' builds never write into each other's folder; said once."""
+    import os
+    import threading
+
+    monkeypatch.setattr(dae, "_own_cwd", lambda: False)
+    monkeypatch.setattr(dae, "_WARNED", set())
+    monkeypatch.chdir(tmp_path)
+    folders = {k: tmp_path / k for k in "ab"}
+    for f in folders.values():
+        f.mkdir()
+    started = {k: threading.Event() for k in "ab"}
+    seen: dict[str, list[str]] = {}
+
+    def build(k: str) -> str:
+        other = "b" if k == "a" else "a"
+        seen[k] = [os.getcwd()]
+        started[k].set()
+        started[other].wait(0.5)  # overlaps the other's build, unless the other must wait its turn
+        seen[k].append(os.getcwd())
+        return k
+
+    with warnings.catch_warnings(record=True) as said:
+        warnings.simplefilter("always")
+        threads = [threading.Thread(target=dae.in_folder, args=(folders[k], build, k)) for k in "ab"]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+    assert seen == {k: [str(folders[k])] * 2 for k in "ab"}
+    assert sum(issubclass(w.category, dae.JitWarning) for w in said) == 1
     assert os.getcwd() == str(tmp_path)

@@ -56,9 +56,7 @@ UNWRITABLE = [
     ("studies.seeds", [*SEEDS, "--out", "/proc/nope/out"], "--out: "),
     ("studies.seeds", [*SEEDS, "--csv", "/sys/nope/s.csv"], "--csv: "),
     ("studies.fair", ["--controllers", "pd", "--trials", "2", "--out", "/proc/nope/fair"], "--out: "),
-    # fair says the field, not the flag, today (it calls check_storage outside said_in): either is taken here
-    ("studies.fair", ["--controllers", "pd", "--trials", "2", "--storage", "journal:/sys/nope/f.log"],
-     ("--storage: ", "storage: ")),
+    ("studies.fair", ["--controllers", "pd", "--trials", "2", "--storage", "journal:/sys/nope/f.log"], "--storage: "),
     ("tuning.recover", [SYS_FILE], SYS_FILE + ": "),
 ]
 

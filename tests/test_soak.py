@@ -354,15 +354,18 @@ ENDLESS = 1000  # the other killed runs: trials left whenever they are killed (a
 PHASES = ("creation", "baseline", "trials", "export")
 
 
-def kill_at(journal: Path, cmd: Command, threshold: int) -> int | None:
-    """Poll the journal's size; the command's children once it reaches `threshold` (the kill follows at once),
-    None when the command ended first."""
+def kill_at(journal: Path, cmd: Command, threshold: int, export: Path | None = None) -> int | None:
+    """Poll the journal's size (and, given `export`, whether the export's temporary file exists yet); the command's
+    children once the journal reaches `threshold` or the export is being written (the kill follows at once), None
+    when the command ended first."""
     while not gone(cmd.pid):
         try:
             if journal.stat().st_size >= threshold:
                 return [c for c in children(cmd.pid) if c not in cmd.relays]
         except FileNotFoundError:
             pass
+        if export is not None and any(export.parent.glob(f".{export.name}.*.tmp")):
+            return [c for c in children(cmd.pid) if c not in cmd.relays]
         time.sleep(0.0005)
     return None
 
@@ -386,7 +389,9 @@ def test_kill_anywhere_then_total(tmp_path, zygote):
         threshold = {"creation": lambda: rng.randint(1, ends[2]),
                      "baseline": lambda: rng.randint(ends[2], first_trial_done),
                      "trials": lambda: rng.randint(first_trial_done, size - 400),
-                     "export": lambda: rng.randint(size - 400, size)}[phase]()
+                     # the last records, or the export's own write, whichever comes first: never past the end, so
+                     # that every round kills (a run's journal can end some bytes short of the profile's)
+                     "export": lambda: rng.randint(size - 400, size - 150)}[phase]()
         group = (seed // len(PHASES)) % 2 == 0  # each phase with both kinds of kill
         where = f"seed {seed} ({phase}, at {threshold} of {size} B, kill {'the group' if group else 'the command'})"
         try:
@@ -405,10 +410,11 @@ def one_round(zygote, folder: Path, threshold: int, group: bool, host: str, wher
     """One kill and its --total; returns how many trials were RUNNING at the kill."""
     journal, export = folder / "soak-journal.log", folder / "g.yaml"
     cmd = zygote.start(args(journal, export, trials=trials), folder)
-    workers = kill_at(journal, cmd, threshold)
+    workers = kill_at(journal, cmd, threshold, export if trials != ENDLESS else None)
     if workers is not None:
         (with_group if group else os.kill)(cmd.pid, signal.SIGKILL)
     zygote.wait(cmd, f"{where}: the killed run")
+    assert workers is not None, "the command ended before the kill: a round that kills nothing proves nothing"
     if workers is not None and not group:  # the command alone: its workers must go by themselves
         deadline = time.monotonic() + GUARD
         while not all(gone(w) for w in workers) and time.monotonic() < deadline:

@@ -505,15 +505,14 @@ def test_a_lock_left_by_a_killed_writer_of_the_tool_is_taken_over_at_once(tmp_pa
     got = threading.Event()
 
     def take() -> None:
-        with warnings.catch_warnings(record=True) as seen:
-            warnings.simplefilter("always")
-            with ts.JournalLock(log, grace_period=None):
-                got.set()
-        take.said = run_warnings(seen)
+        with ts.JournalLock(log, grace_period=None):
+            got.set()
 
-    t = threading.Thread(target=take, daemon=True)
-    t.start()
-    t.join(120)  # a hang guard, not a speed bound: without the record this waits for ever
+    with warnings.catch_warnings(record=True) as seen:  # recorded here, not in the thread (module-wide state)
+        warnings.simplefilter("always")
+        t = threading.Thread(target=take, daemon=True)
+        t.start()
+        t.join(120)  # a hang guard, not a speed bound: without the record this waits for ever
     assert got.is_set(), "the dead writer's lock was not taken over"
-    assert any("died holding it" in m for m in take.said)
+    assert any("died holding it" in m for m in run_warnings(seen))
     assert not os.path.lexists(str(log) + ".lock")

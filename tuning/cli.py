@@ -13,8 +13,9 @@ from collections.abc import Callable
 
 from controllers import CONTROLLERS
 from controllers.closed_loop import START_POSES
+from model.dae import JitWarning
 from model.disturbances import DISTURBANCE_KINDS
-from model.errors import InputError, RunError, one_line_warning
+from model.errors import InputError, RunError, RunWarning, one_line_warning
 from model.scenarios import SCENARIOS
 from model.trajectories import DEFAULT_TRAJECTORY, TRAJECTORIES
 
@@ -114,6 +115,10 @@ def run_cli(main: Callable[[list[str] | None], int], argv: list[str] | None = No
     """Map exceptions to one-line messages: bad input -> 2, failed run -> 1; warnings print as one line."""
     with warnings.catch_warnings():
         warnings.showwarning = one_line_warning
+        # the tool's own notes are output, as they were when they were prints: every one shown, whatever the
+        # interpreter's warning options (-W, PYTHONWARNINGS) say
+        for category in (RunWarning, JitWarning):
+            warnings.simplefilter("always", category)
         return _run(main, argv)
 
 

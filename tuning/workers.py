@@ -46,10 +46,11 @@ import optuna
 from optuna.storages import BaseStorage, RDBStorage
 from optuna.trial import TrialState
 
+from model.dae import JitWarning
 from model.errors import RunError, RunWarning, one_line_warning
 
 from .objective import Objective, TrialFailed
-from .storage import open_storage
+from .storage import hide_password, open_storage
 from .study import GracefulStop, derived_seed, make_sampler
 
 
@@ -208,8 +209,8 @@ def reap_stale(study: optuna.Study, storage: BaseStorage, grace: float, run_id: 
 class Heartbeat:
     """Writes time.time() into the trial's `heartbeat` user attribute every `interval` s."""
 
-    def __init__(self, trial: optuna.Trial, interval: float) -> None:
-        self.trial, self.interval = trial, interval
+    def __init__(self, trial: optuna.Trial, interval: float, url: str | None = None) -> None:
+        self.trial, self.interval, self.url = trial, interval, url  # url: to keep its password out of a warning
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
 
@@ -222,8 +223,9 @@ class Heartbeat:
             except Exception as exc:  # a storage hiccup: say so, keep beating
                 failed += 1
                 if failed == 1:
+                    why = hide_password(str(exc), self.url) if self.url else str(exc)
                     warnings.warn(f"heartbeat of trial {self.trial.number} failed ({exc.__class__.__name__}: "
-                                  f"{exc}); retrying", RunWarning, stacklevel=1)
+                                  f"{why}); retrying", RunWarning, stacklevel=1)
 
     def __enter__(self) -> Heartbeat:
         self.trial.set_user_attr("heartbeat", time.time())
@@ -258,7 +260,7 @@ def run_trials(study: optuna.Study, storage: BaseStorage, spec: RunSpec, claim: 
             if trial.user_attrs.get(k) != v:
                 trial.set_user_attr(k, v)
         try:
-            with Heartbeat(trial, spec.heartbeat) if beats else contextlib.nullcontext():
+            with Heartbeat(trial, spec.heartbeat, spec.storage_url) if beats else contextlib.nullcontext():
                 values = obj(trial, spec.multi_objective, guard=stop.simulating())
         except TrialFailed:  # its reason is in its user attributes
             _tell(study, trial, number, spec, state=TrialState.FAIL)
@@ -365,14 +367,18 @@ def _die_with_parent(parent: int) -> None:
         os._exit(1)
 
 
-def _portable(exc: BaseException) -> bytes:
+def _portable(exc: BaseException, url: str | None = None) -> bytes:
     """A worker's error as the command can raise it again: the exception itself when it survives pickling
-    (an OSError keeps its errno and file), else a RunError with its type and message."""
-    with contextlib.suppress(Exception):
-        blob = pickle.dumps(exc)
-        if type(pickle.loads(blob)) is type(exc):
-            return blob
-    return pickle.dumps(RunError(f"{exc.__class__.__name__}: {exc}"))
+    (an OSError keeps its errno and file) and its message holds no password of `url`, else a RunError with its
+    type and (cleaned) message."""
+    text = str(exc)
+    clean = hide_password(text, url) if url else text
+    if clean == text:
+        with contextlib.suppress(Exception):
+            blob = pickle.dumps(exc)
+            if type(pickle.loads(blob)) is type(exc):
+                return blob
+    return pickle.dumps(RunError(f"{exc.__class__.__name__}: {clean}"))
 
 
 def _worker(spec: RunSpec, index: int, counter, limit: int, deadline: float, halt, done, errors,
@@ -380,6 +386,8 @@ def _worker(spec: RunSpec, index: int, counter, limit: int, deadline: float, hal
     _die_with_parent(parent)
     optuna.logging.set_verbosity(optuna.logging.ERROR)
     warnings.showwarning = one_line_warning  # a child process: its warnings are lines on stderr, as the command's
+    for category in (RunWarning, JitWarning):
+        warnings.simplefilter("always", category)
     stop = GracefulStop(restore=False, quiet=True)
     try:
         with stop:
@@ -406,7 +414,7 @@ def _worker(spec: RunSpec, index: int, counter, limit: int, deadline: float, hal
 
             run_trials(study, storage, spec, claim, stop, on_done)
     except Exception as exc:  # said once, by the command (a traceback per worker would bury it)
-        errors.put(_portable(exc))
+        errors.put(_portable(exc, spec.storage_url))
         sys.exit(1)
 
 
