@@ -372,3 +372,19 @@ def test_workers_fork_only_on_linux_without_other_threads(monkeypatch):
     finally:
         stop.set()
         th.join()
+
+
+def test_a_trial_taken_but_never_labelled_is_reaped_after_the_label_wait_not_the_grace(journal, monkeypatch):
+    """The enqueued baseline is taken by Optuna's ask, then labelled with its process in further writes; a taker
+    killed in between leaves a RUNNING trial with no pid and no heartbeat, which nobody can beat for. It is
+    reaped after LABEL_WAIT, not after --grace; a labelled trial still waits its grace."""
+    import tuning.workers as wk
+
+    study, storage = journal
+    bare = running_trial(study)  # no labels at all
+    labelled = running_trial(study, run_id="r", host="elsewhere", pid=1)
+    monkeypatch.setattr(wk, "LABEL_WAIT", 0.01)
+    time.sleep(0.05)  # older than the label wait (a lower bound on age, not a speed bound)
+    assert reap_stale(study, storage, grace=600.0) == 1
+    got = states(study)
+    assert got[bare][0] == TrialState.FAIL and got[labelled] == (TrialState.RUNNING, None)

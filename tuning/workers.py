@@ -154,6 +154,9 @@ def _fail(storage: BaseStorage, study_id: int, t: optuna.trial.FrozenTrial, reas
         return False
 
 
+LABEL_WAIT = 5.0  # s: a RUNNING trial without its process's labels after this long was taken by one that died
+
+
 def reap_stale(study: optuna.Study, storage: BaseStorage, grace: float, run_id: str | None = None, *,
                live_run: str | None = None) -> int:
     """Mark FAIL the RUNNING trials whose worker is dead.
@@ -197,7 +200,10 @@ def reap_stale(study: optuna.Study, storage: BaseStorage, grace: float, run_id: 
         beat = ua.get("heartbeat")
         if beat is None:  # not beaten yet (just asked), or on an RDB storage an earlier version's trial
             start = t.datetime_start.timestamp() if t.datetime_start else now
-            stale = now - start > grace and (not rdb or "run_id" in ua)
+            # a trial taken but never labelled with its process (its taker died between the two writes: the
+            # enqueued baseline, which `ask` takes): no one can beat for it; its labels follow within milliseconds
+            wait = grace if "pid" in ua else min(grace, LABEL_WAIT)
+            stale = now - start > wait and (not rdb or "run_id" in ua)
         else:
             stale = now - float(beat) > grace
         if stale:
