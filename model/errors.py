@@ -11,7 +11,6 @@ import copy
 import re
 from collections.abc import Mapping
 
-
 # what str.splitlines splits on, written as escapes: an error is one line whatever a user's value holds
 _ONE_LINE = str.maketrans({c: c.encode("unicode_escape").decode() for c in
                            "\n\r\x0b\x0c\x1c\x1d\x1e\x85\u2028\u2029"})
