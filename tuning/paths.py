@@ -124,17 +124,18 @@ def nearest_existing(path: Path) -> Path:
     return probe
 
 
-def _refuse_bad_name(path: Path, flag: str) -> None:
+def _refuse_bad_name(path: Path, flag: str, error: type[InputError] = OutputPathError) -> None:
     fault = name_fault(path)
     if fault:
-        raise OutputPathError(f"{flag}: cannot create {os.fspath(path)!r} ({fault})", names=(flag,))
+        raise error(f"{flag}: cannot create {os.fspath(path)!r} ({fault})", names=(flag,))
 
 
 def _folder(path: Path) -> Path:
     return path.parent if str(path.parent) else Path(".")
 
 
-def check_output_file(path: str | os.PathLike[str] | None, flag: str) -> None:
+def check_output_file(path: str | os.PathLike[str] | None, flag: str, *, error: type[InputError] = OutputPathError,
+                      appended: bool = False) -> None:
     """A file we will write (atomically, creating its folders): it must be a writable file, or creatable.
 
     Parameters
@@ -143,6 +144,11 @@ def check_output_file(path: str | os.PathLike[str] | None, flag: str) -> None:
         The file; None: nothing to check.
     flag : str
         The field or flag that gave it, first in the message (and the error's `names`).
+    error : type of InputError
+        What to raise (a storage raises its StorageError).
+    appended : bool
+        An existing file is appended to in place (a journal, whose lock files go beside it), not replaced
+        through a temporary file: the messages say so.
 
     Raises
     ------
@@ -152,19 +158,21 @@ def check_output_file(path: str | os.PathLike[str] | None, flag: str) -> None:
     if path is None:
         return
     path = Path(path)
-    _refuse_bad_name(path, flag)
+    _refuse_bad_name(path, flag, error)
     try:
         if path.exists():
-            if path.is_dir() or not can_append(path):
-                raise OutputPathError(f"{flag}: {path} is not a writable file", names=(flag,))
-            if not can_create_in(_folder(path)):  # replaced through a temporary file beside it
-                raise OutputPathError(f"{flag}: cannot replace {path} (its folder is not writable)", names=(flag,))
+            if path.is_dir() or not can_append(path):  # opened for append, nothing written
+                raise error(f"{flag}: {path} is not a writable file", names=(flag,))
+            if not can_create_in(_folder(path)):  # replaced through a temporary file beside it, or its lock files
+                how = "write" if appended else "replace"
+                raise error(f"{flag}: cannot {how} {path} (its folder is not writable)", names=(flag,))
             return
-        probe = nearest_existing(_folder(path))
+        probe = nearest_existing(_folder(path))  # the nearest existing ancestor must let us create the folders
         if not probe.is_dir() or not can_create_in(probe):
-            raise OutputPathError(f"{flag}: cannot create {path} ({probe} is not a writable folder)", names=(flag,))
+            what = "is not writable" if appended else "is not a writable folder"
+            raise error(f"{flag}: cannot create {path} ({probe} {what})", names=(flag,))
     except OSError as exc:  # stat itself fails: a folder we may not search, a name too long
-        raise OutputPathError(f"{flag}: cannot write {path} ({exc.strerror})", names=(flag,)) from None
+        raise error(f"{flag}: cannot write {path} ({exc.strerror})", names=(flag,)) from None
 
 
 def check_output_dir(path: str | os.PathLike[str] | None, flag: str) -> None:

@@ -358,23 +358,9 @@ def is_journal(url: str) -> bool:
 
 def _check_writable_file(path: Path, what: str) -> None:
     # probed, not asked (tuning.paths): os.access says yes to root for /proc and /sys
-    from .paths import can_append, can_create_in, name_fault, nearest_existing
+    from .paths import check_output_file
 
-    if fault := name_fault(path):
-        raise StorageError(f"{what}: cannot create {str(path)!r} ({fault})", names=(what,))
-    parent = path.parent if str(path.parent) else Path(".")
-    try:
-        if path.exists():
-            if path.is_dir() or not can_append(path):  # appended to: opened for append, nothing written
-                raise StorageError(f"{what}: {path} is not a writable file", names=(what,))
-            if not can_create_in(parent):  # the journal's lock files (SQLite's rollback journal) go beside it
-                raise StorageError(f"{what}: cannot write {path} (its folder is not writable)", names=(what,))
-            return
-        probe = nearest_existing(parent)  # the nearest existing ancestor must let us create the folders
-        if not probe.is_dir() or not can_create_in(probe):
-            raise StorageError(f"{what}: cannot create {path} ({probe} is not writable)", names=(what,))
-    except OSError as exc:  # stat itself fails: a folder we may not search, a name too long
-        raise StorageError(f"{what}: cannot write {path} ({exc.strerror})", names=(what,)) from None
+    check_output_file(path, what, error=StorageError, appended=True)
 
 
 def _check_existing_file(path: Path, what: str) -> None:
