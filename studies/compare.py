@@ -21,10 +21,18 @@ from controllers import CONTROLLERS
 from model.errors import InputError
 from model.params import write_text_atomic
 from model.scenarios import get_scenario
-from tuning.cli import ArgumentParser, add_run_options, drive_overrides, parse_scenario, run_cli
+from tuning.cli import (
+    REQUIREMENTS_GROUP,
+    ArgumentParser,
+    add_requirement_options,
+    add_run_options,
+    drive_overrides,
+    parse_requirements,
+    parse_scenario,
+    run_cli,
+)
 from tuning.gains_io import load_gains
 from tuning.paths import check_output_dir
-from tuning.search import add_requirement_options, parse_requirements
 from tuning.storage import DEFAULT_STORAGE, display_url, open_storage, storage_default, storage_help, study_names
 from tuning.study import best_trial, feasible, pareto_front
 from tuning.study_table import study_table
@@ -191,7 +199,7 @@ def main(argv: list[str] | None = None) -> int:
     g.add_argument("--all-studies", action="store_true", help="every study in the storage")
     ap.add_argument("--out", default="runs/compare", help="output folder")
     ap.add_argument("--duration", type=float, default=10.0, help="horizon [s]")
-    add_requirement_options(ap)
+    add_requirement_options(ap.add_argument_group(REQUIREMENTS_GROUP))
     add_run_options(ap)
     a = ap.parse_args(argv)
     reqs = parse_requirements(a.require, a.requirements)

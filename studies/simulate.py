@@ -19,12 +19,21 @@ from model.errors import InputError, check_horizon
 from model.params import write_text_atomic
 from model.scenarios import get_scenario
 from model.trajectories import DEFAULT_TRAJECTORY, make_reference
-from tuning.cli import ArgumentParser, add_run_options, controller_arg, drive_overrides, parse_scenario, run_cli
+from tuning.cli import (
+    REQUIREMENTS_GROUP,
+    ArgumentParser,
+    add_requirement_options,
+    add_run_options,
+    controller_arg,
+    drive_overrides,
+    parse_requirements,
+    parse_scenario,
+    run_cli,
+)
 from tuning.gains_io import GainsFile, GainsFileError, load_gains
 from tuning.objective import Objective
 from tuning.paths import check_output_file
 from tuning.requirements import Requirement, RequirementError, parse_requirement
-from tuning.search import add_requirement_options, parse_requirements
 from tuning.tables import format_table
 from tuning.verdict import verdict_rows, verdict_table
 
@@ -121,7 +130,7 @@ def main(argv: list[str] | None = None) -> int:
                          "plant with fixed RK4 steps)")
     ap.add_argument("--csv", help="write the time series here")
     ap.add_argument("--plot", help="write a PNG figure here")
-    add_requirement_options(ap)
+    add_requirement_options(ap.add_argument_group(REQUIREMENTS_GROUP))
     ap.add_argument("--max-torque", type=float, default=None, metavar="NM",
                     help="peak |tau_cmd| limit of the verdict in N m, replaces the peak requirement (default: the "
                          "--gains YAML's, else the drive's tau_max or 1.002 x the baseline's peak)")

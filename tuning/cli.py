@@ -19,6 +19,8 @@ from model.errors import InputError, RunError, RunWarning, one_line_warning
 from model.scenarios import SCENARIOS
 from model.trajectories import DEFAULT_TRAJECTORY, TRAJECTORIES
 
+from .requirements import EXAMPLE, Requirement, load_requirements, parse_requirement
+
 
 def add_run_options(ap: argparse.ArgumentParser, seed: bool = True) -> None:
     """The options every simulating command shares; seed=False where the command has its own --seed."""
@@ -62,6 +64,25 @@ def add_drive_options(ap: argparse.ArgumentParser) -> None:
 
 def drive_overrides(a: argparse.Namespace) -> dict:
     return {k.removeprefix("drive_"): v for k, v in vars(a).items() if k.startswith("drive_") and v is not None}
+
+
+REQUIREMENTS_GROUP = "requirements (per joint and scenario; default: no worse than the default gains)"
+
+
+def add_requirement_options(g, text_dest: str = "require", files_dest: str = "requirements", note: str = "") -> None:
+    """--require (repeatable) and --requirements FILE.yaml (repeatable) on `g`, a parser or its group
+    (REQUIREMENTS_GROUP); note: added to --require's help. Read them with `parse_requirements`."""
+    g.add_argument("--require", dest=text_dest, action="append", default=[], metavar="REQ",
+                   help=f"a requirement, repeatable; metrics conv [s], rms [rad], peak [N m], chatter [N m/s] "
+                        f"({EXAMPLE}){note}")
+    g.add_argument("--requirements", dest=files_dest, action="append", default=[], metavar="FILE.yaml",
+                   help="a YAML file 'require: [rms<=0.2mrad, ...]', repeatable")
+
+
+def parse_requirements(texts: list[str], files: list[str]) -> tuple[Requirement, ...]:
+    """The requirements of --requirements files, then of --require texts; errors name the flag."""
+    reqs = [r for f in files for r in load_requirements(f, "--requirements")]
+    return tuple(reqs + [parse_requirement(t, "--require") for t in texts])
 
 
 def controller_arg(ap: argparse.ArgumentParser, default: str | None = "bsmc", help_: str = "control law") -> None:

@@ -33,8 +33,9 @@ from model.errors import InputError
 from model.scenarios import SCENARIOS, get_scenario
 from model.trajectories import DEFAULT_TRAJECTORY, TRAJECTORIES
 
+from .cli import REQUIREMENTS_GROUP
 from .objective import COSTS, Objective
-from .requirements import EXAMPLE, REQUIREMENT_RULES, Requirement, check_scenarios, parse_requirement
+from .requirements import REQUIREMENT_RULES, Requirement, check_scenarios, parse_requirement
 
 
 class ProblemError(InputError):
@@ -82,18 +83,15 @@ def _add_scenarios(g, dest: str, default) -> None:
 
 
 def _add_requirements(g, dest: str, default) -> None:
-    g.add_argument("--require", dest=f"{dest}_text", action="append", default=[], metavar="REQ",
-                   help=f"a requirement, repeatable; metrics conv [s], rms [rad], peak [N m], chatter [N m/s] "
-                        f"({EXAMPLE}); default: no worse than the default gains")
-    g.add_argument("--requirements", dest=f"{dest}_files", action="append", default=[], metavar="FILE.yaml",
-                   help="a YAML file 'require: [rms<=0.2mrad, ...]', repeatable")
+    from .cli import add_requirement_options
+
+    add_requirement_options(g, f"{dest}_text", f"{dest}_files", note="; default: no worse than the default gains")
 
 
 def _read_requirements(a: argparse.Namespace, dest: str) -> tuple[Requirement, ...]:
-    from .requirements import load_requirements
+    from .cli import parse_requirements
 
-    reqs = [r for f in getattr(a, f"{dest}_files") for r in load_requirements(f, "--requirements")]
-    return tuple(reqs + [parse_requirement(t, "--require") for t in getattr(a, f"{dest}_text")])
+    return parse_requirements(getattr(a, f"{dest}_text"), getattr(a, f"{dest}_files"))
 
 
 def _add_drive(g, dest: str, default) -> None:
@@ -181,7 +179,7 @@ class Problem:
     requirements: tuple[Requirement, ...] = field(default=(), metadata=option(
         "--require", "--requirements", add=_add_requirements, read=_read_requirements, config_key="requirements",
         config=lambda p, v: {"rules": REQUIREMENT_RULES, "stated": [str(r) for r in v]},
-        group="requirements (per joint and scenario; default: no worse than the default gains)"))
+        group=REQUIREMENTS_GROUP))
     max_torque: float | None = field(default=None, metadata=option(  # N m
         "--max-torque", type=float, metavar="NM",
         help="peak |tau_cmd| limit in N m, replaces the peak requirement (default: the drive's tau_max where the "

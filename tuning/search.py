@@ -48,7 +48,6 @@ from .job import (  # noqa: F401 (re-exported: the names the other commands and 
 from .objective import Objective
 from .paths import check_output_file
 from .problem import Problem, add_problem_options, problem_flags, problem_from_args
-from .requirements import EXAMPLE, Requirement, load_requirements, parse_requirement
 from .storage import PASSWORD_HINT, client_commands, has_password, storage_default, storage_help
 from .study import GracefulStop, counts, named_constraints, pareto_front
 from .tables import format_table
@@ -147,20 +146,6 @@ def said_in(terms: Mapping[str, str]):
 def infeasible_path(path: Path) -> Path:
     """runs/x.yaml -> runs/x.infeasible.yaml: gains that meet no requirement set never take the asked name."""
     return path.with_name(path.stem + ".infeasible" + (path.suffix or ".yaml"))
-
-
-def parse_requirements(texts: list[str], files: list[str]) -> tuple[Requirement, ...]:
-    reqs = [r for f in files for r in load_requirements(f, "--requirements")]
-    return tuple(reqs + [parse_requirement(t, "--require") for t in texts])
-
-
-def add_requirement_options(ap: ArgumentParser) -> None:
-    g = ap.add_argument_group("requirements (per joint and scenario; default: no worse than the default gains)")
-    g.add_argument("--require", action="append", default=[], metavar="REQ",
-                   help=f"a requirement, repeatable; metrics conv [s], rms [rad], peak [N m], chatter [N m/s] "
-                        f"({EXAMPLE})")
-    g.add_argument("--requirements", action="append", default=[], metavar="FILE.yaml",
-                   help="a YAML file 'require: [rms<=0.2mrad, ...]', repeatable")
 
 
 def add_run_options(ap: ArgumentParser, fields: tuple[str, ...] | None = None) -> None:
