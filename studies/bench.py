@@ -141,7 +141,8 @@ def bench_scaling(repeat: int) -> pd.DataFrame:
 
 
 def bench_workers(n_trials: int, pg_url: str | None, problem: Problem | None = None) -> pd.DataFrame:
-    """The same study (default BSMC, scenario 2; TPE) with 1 and 2 worker processes, journal file and PostgreSQL."""
+    """The same study (default BSMC, scenario 2; the search's default sampler) with 1 and 2 worker processes, journal
+    file and PostgreSQL; 1 worker is the command's own loop, with its --jobs helpers."""
     problem = problem or Problem()
     import contextlib
     import io
@@ -303,6 +304,41 @@ def bench_tuning(n_trials: int, problem: Problem | None = None) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+SEARCH_VARIANTS = {  # label -> run options: the default search, and the old default's sampler and loop
+    "default (joints, --jobs 2)": {},
+    "tpe, --jobs 1 (the default before)": {"sampler": "tpe", "jobs": 1},
+}
+
+
+def bench_scale(n_trials: int, problem: Problem | None = None, tail: int = 200, seed: int = 0) -> pd.DataFrame:
+    """The whole search (run_search, journal file) of n_trials, default and the earlier default: trials/s over the
+    run and over its last `tail` trials (trial completion times), and the best feasible value."""
+    import contextlib
+    import io
+
+    from tuning.search import SearchConfig, run_search
+
+    problem = problem or Problem()
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for label, run in SEARCH_VARIANTS.items():
+            name = f"scale-{len(rows)}"
+            cfg = SearchConfig(problem, trials=n_trials, seed=seed, storage=f"journal:{Path(tmp) / f'{name}.log'}",
+                               study=name, export=str(Path(tmp) / f"{name}.yaml"), summary=False, progress=False,
+                               **run)
+            t0 = time.perf_counter()
+            with contextlib.redirect_stderr(io.StringIO()):
+                res = run_search(cfg, log=lambda _: None)
+            wall = time.perf_counter() - t0
+            done = sorted(t.datetime_complete for t in res.study.get_trials(deepcopy=False) if t.datetime_complete)
+            k = min(tail, len(done) - 1)
+            span = (done[-1] - done[-1 - k]).total_seconds()
+            rows.append({"search": label, "trials": n_trials, "seed": seed, "wall [s]": wall,
+                         "trials/s": n_trials / wall, f"trials/s, last {k}": k / span if span > 0 else np.nan,
+                         "best feasible": res.best.value if res.best is not None else np.nan})
+    return pd.DataFrame(rows)
+
+
 def bench_codegen(calls: int = 100_000) -> pd.DataFrame:
     """Each controller's law as generated C (studies.codegen, default gains): the time per call measured by a C
     loop of `calls` calls (no Python in the timing), its median and 99th percentile in us, the timer's own cost,
@@ -314,8 +350,8 @@ def bench_codegen(calls: int = 100_000) -> pd.DataFrame:
     return pd.DataFrame(timing_table(calls))
 
 
-SECTIONS = ("build", "runs", "sampled", "scaling", "baseline", "requirements", "tuning", "workers",
-            "codegen")  # printed order
+SECTIONS = ("build", "runs", "sampled", "scaling", "baseline", "requirements", "tuning", "search", "scale",
+            "workers", "codegen")  # printed order
 
 
 def parse_sections(text: str) -> tuple[str, ...]:
@@ -333,7 +369,8 @@ def parse_sections(text: str) -> tuple[str, ...]:
 def build_parser(problem_cls: type[Problem] = Problem) -> ArgumentParser:
     """The command's options; the Problem's fields come from tuning.problem (COMMANDS says which it sets itself)."""
     ap = ArgumentParser(prog="python -m studies.bench", description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="fewer repeats and trials (under a minute)")
+    ap.add_argument("--quick", action="store_true",
+                    help="fewer repeats and trials (about two minutes; the scale section runs 300 trials, not 2000)")
     ap.add_argument("--repeat", type=int, default=None, help="repeats per timing (default 15, quick 5)")
     ap.add_argument("--trials", type=int, default=None, help="trials per tuning benchmark (default 200, quick 40)")
     ap.add_argument("--no-interpreted", action="store_true", help="skip the interpreted (no-JIT) baseline")
@@ -361,7 +398,7 @@ def main(argv: list[str] | None = None, problem_cls: type[Problem] = Problem) ->
     optuna.logging.set_verbosity(optuna.logging.ERROR)
     print(f"{jit_status()}; {os.cpu_count()} cores; {datetime.date.today().isoformat()}")
 
-    runs = samp = base = req = tun = work = gen = None
+    runs = samp = base = req = tun = work = gen = search = scale = None
     if "build" in sections:
         print("build times", file=sys.stderr)
         print(format_table(bench_build(repeat), nan="-"))
@@ -393,10 +430,20 @@ def main(argv: list[str] | None = None, problem_cls: type[Problem] = Problem) ->
         print(f"\ntuning throughput, {trials} trials, {what}, TPE", file=sys.stderr)
         tun = bench_tuning(trials, problem)
         print(format_table(tun, nan="-"))
+    if "search" in sections:
+        print(f"\nthe search, {trials} trials, {what}, journal file: the default against the earlier default",
+              file=sys.stderr)
+        search = bench_scale(trials, problem, tail=trials // 2)
+        print(format_table(search, nan="-"))
+    if "scale" in sections:
+        n = 300 if a.quick else 2000
+        print(f"\nthe search at scale, {n} trials, {what}, journal file (minutes)", file=sys.stderr)
+        scale = bench_scale(n, problem, tail=200 if not a.quick else 100)
+        print(format_table(scale, nan="-"))
     if "workers" in sections:
         wt = 100 if a.quick else 400
         study_text = "BSMC study, scenario 2" if problem == Problem() else f"study {problem.study_name()}"
-        print(f"\nparallel workers, {wt}-trial {study_text}, TPE (whole command, worker start-up included)",
+        print(f"\nparallel workers, {wt}-trial {study_text}, default sampler (whole command, worker start-up included)",
               file=sys.stderr)
         work = bench_workers(wt, None if a.quick else a.postgres, problem)  # PostgreSQL alone takes a minute
         print(format_table(work, nan="-"))
@@ -438,6 +485,16 @@ def main(argv: list[str] | None = None, problem_cls: type[Problem] = Problem) ->
             print(f"requirements_cost_ratio_s{sc}: {float(r['ratio'].iloc[0]):.2f}")
     if tun is not None:
         print(f"trials_per_s_default_storage: {float(tun['trials/s'].iloc[0]):.1f}")
+    for key, table in (("search", search), ("scale", scale)):
+        if table is None:
+            continue
+        for i, tag in ((0, "default"), (1, "tpe_jobs1")):
+            r = table.iloc[i]
+            last = next(c for c in table.columns if c.startswith("trials/s, last"))
+            n_last = last.rsplit(" ", 1)[1]
+            print(f"{key}_{r['trials']}_{tag}_trials_per_s: {r['trials/s']:.1f}")
+            print(f"{key}_{r['trials']}_{tag}_trials_per_s_last_{n_last}: {r[last]:.1f}")
+            print(f"{key}_{r['trials']}_{tag}_best: {r['best feasible']:.6g}")
     storages = (("journal file (default)", "journal"), ("postgresql", "postgres"))
     for label, key in storages if work is not None else ():
         w = work[(work.storage == label) & (work.workers == 2)]
@@ -446,6 +503,11 @@ def main(argv: list[str] | None = None, problem_cls: type[Problem] = Problem) ->
         elif len(w):
             print(f"two_worker_speedup_{key}: {float(w['speedup'].iloc[0]):.2f}")
             print(f"two_worker_speedup_{key}_first_to_last_trial: {float(w['speedup, first to last'].iloc[0]):.2f}")
+    if work is not None and (work.storage == "postgresql").any():
+        for workers in (1, 2):
+            j = work[(work.storage == "journal file (default)") & (work.workers == workers)]["trials/s"]
+            pg = work[(work.storage == "postgresql") & (work.workers == workers)]["trials/s"]
+            print(f"postgres_to_journal_trials_per_s_w{workers}: {float(pg.iloc[0] / j.iloc[0]):.2f}")
     if gen is not None and "median [us]" in gen:
         print(f"codegen_cc_flags: {gen['cc flags'].iloc[0]}")
         for _, r in gen.iterrows():

@@ -20,10 +20,11 @@ import pandas as pd
 
 from model.errors import InputError
 from tuning.cli import ArgumentParser, run_cli
-from tuning.job import RUN
+from tuning.job import RUN, sampler_name
 from tuning.paths import check_output_dir, check_output_file
 from tuning.problem import Problem, add_problem_options, problem_from_args
 from tuning.search import SearchConfig, run_search
+from tuning.study import SAMPLERS
 from tuning.tables import format_table
 
 
@@ -73,6 +74,7 @@ def seed_row(seed: int, res) -> dict:
         "worst rms [mrad]": 1e3 * worst(rms, label) if label else np.nan,
         "baseline worst rms [mrad]": 1e3 * worst(rms, "baseline"),
         "trial": res.exported.number if res.exported is not None else -1,
+        "trials [s]": res.wall,
     }
 
 
@@ -82,6 +84,13 @@ def build_parser(problem_cls: type[Problem] = Problem) -> ArgumentParser:
     ap.add_argument("--seeds", type=parse_seeds, default=parse_seeds("1-10"), metavar="RANGE",
                     help="seeds, e.g. 1-10 or 1,3,7 (default: 1-10)")
     ap.add_argument("--trials", type=int, default=RUN.trials, metavar="N", help="trials per seed")
+    ap.add_argument("--sampler", default=RUN.sampler, choices=SAMPLERS,
+                    help="the search's sampler (default: the search's own, joints)")
+    ap.add_argument("--jobs", type=int, default=RUN.jobs, metavar="K",
+                    help="trials drawn and evaluated at once (the search's --jobs)")
+    ap.add_argument("--reference", type=float, default=None, metavar="ISE",
+                    help="an ISE in rad^2 s (e.g. the best known) to read each seed's ISE against: adds its ratio "
+                         "and the count within 1.15 times it")
     ap.add_argument("--csv", default=None, metavar="PATH", help="also write the per-seed table here")
     ap.add_argument("--out", default=None, metavar="DIR",
                     help="keep each seed's journal and exported gains here, s<seed>.log and s<seed>.yaml "
@@ -96,6 +105,10 @@ def main(argv: list[str] | None = None, problem_cls: type[Problem] = Problem) ->
     a = ap.parse_args(argv)
     if a.trials < 1:
         raise InputError(f"--trials: expected at least 1, got {a.trials}")
+    if a.jobs < 1:
+        raise InputError(f"--jobs: expected at least 1, got {a.jobs}")
+    if a.reference is not None and not (np.isfinite(a.reference) and a.reference > 0):
+        raise InputError(f"--reference: expected an ISE > 0 in rad^2 s, got {a.reference}")
 
     def problem(seed: int) -> Problem:
         return problem_from_args(a, problem_cls, fixed={"disturbance_seed": seed, "robust_seed": seed})
@@ -112,14 +125,18 @@ def main(argv: list[str] | None = None, problem_cls: type[Problem] = Problem) ->
     rows = []
     with (contextlib.nullcontext(a.out) if a.out else tempfile.TemporaryDirectory(prefix="delta-seeds-")) as tmp:
         for seed in a.seeds:
-            cfg = SearchConfig(problem(seed), trials=a.trials, seed=seed,
+            cfg = SearchConfig(problem(seed), trials=a.trials, seed=seed, sampler=a.sampler, jobs=a.jobs,
                                storage=f"journal:{Path(tmp) / f's{seed}.log'}",
                                export=str(Path(tmp) / f"s{seed}.yaml"), progress=False)
             print(f"seed {seed} ...", file=sys.stderr, flush=True)
             rows.append(seed_row(seed, run_search(cfg, log=lambda _: None)))
     df = pd.DataFrame(rows)
-    print(f"{a.controller}, scenarios {' '.join(map(str, a.scenarios))}, {a.trials} trials per seed, cost {a.cost}; "
-          "each seed in a fresh storage; verdicts from a 1 ms replay")
+    if a.reference is not None:
+        df.insert(2, "ise / reference", df["ise [rad^2 s]"] / a.reference)
+    sampler = a.sampler or sampler_name(None, a.multi_objective)
+    print(f"{a.controller}, scenarios {' '.join(map(str, a.scenarios))}, {a.trials} trials per seed with {sampler}"
+          f"{f', {a.jobs} at a time' if a.jobs > 1 else ''}, "
+          f"cost {a.cost}; each seed in a fresh storage; verdicts from a 1 ms replay")
     print(format_table(df))
     ok = df["meets every requirement"] == "yes"
     cost, base = df["cost"].to_numpy(float), df["baseline cost"].to_numpy(float)
@@ -130,6 +147,12 @@ def main(argv: list[str] | None = None, problem_cls: type[Problem] = Problem) ->
     print(f"medians over the seeds: ise {df['ise [rad^2 s]'].median():.4g} rad^2 s, worst joint's convergence "
           f"{df['worst conv [s]'].median():.4g} s, worst joint's rms after 1 s "
           f"{df['worst rms [mrad]'].median():.4g} mrad")
+    if a.reference is not None:
+        r = df["ise / reference"].to_numpy(float)
+        print(f"ise against the reference {a.reference:.6g} rad^2 s: median {np.nanmedian(r):.3f}x, worst "
+              f"{np.nanmax(r):.3f}x; within 1.15x: {int((r <= 1.15).sum())} of {len(r)}")
+    print(f"trials' wall time per seed: median {df['trials [s]'].median():.2f} s "
+          f"({df['trials [s]'].min():.2f}-{df['trials [s]'].max():.2f})")
     if a.csv:
         from model.params import write_text_atomic
 

@@ -17,6 +17,7 @@ from tqdm import tqdm
 from controllers import BSMCGains, simulate
 from studies.simulate import main as simulate_main
 from tuning import GracefulStop, Problem, TuningResult, tune
+from tuning.objective import scenario_metrics
 
 
 def global_state():
@@ -54,7 +55,7 @@ def test_tune_and_simulate_from_a_script_leave_no_trace(tmp_path, monkeypatch, c
     assert (v["verdict"] != "violated").all() and any("[" in c for c in res.verdict_table().columns)
     np.testing.assert_allclose(head["t"], np.arange(5) * 1e-3)
     # the trial's own cost (ode, tracked) against this replay (reduced, dense): the same model to ~1e-6
-    assert run.cost("ise") == pytest.approx(res.best_trial.user_attrs["cost_s2"], rel=1e-4)
+    assert run.cost("ise") == pytest.approx(scenario_metrics(res.best_trial, 2)["cost"], rel=1e-4)
 
     # the YAML replays to the same verdict
     path = res.save(tmp_path / "g.yaml")
@@ -70,7 +71,8 @@ def test_tune_and_simulate_from_a_script_leave_no_trace(tmp_path, monkeypatch, c
 
 def test_tune_runs_in_another_thread_and_stops_on_request(capfd):
     """From a thread other than the main one (a notebook's worker, a GUI): a stop the caller owns ends the run
-    after the running trial."""
+    after the running batch (trials 2 and 3, drawn together: --jobs 2; from a thread the batch is evaluated in
+    this process, no helper is forked)."""
     stop = GracefulStop()
     box = {}
 
@@ -86,7 +88,7 @@ def test_tune_runs_in_another_thread_and_stops_on_request(capfd):
     th.start()
     th.join(300)
     res = box["res"]
-    assert res.interrupted and not res.aborted and len(res.study.trials) == 3
+    assert res.interrupted and not res.aborted and len(res.study.trials) == 4
     assert capfd.readouterr() == ("", "")
 
 
@@ -140,6 +142,8 @@ def test_a_problem_takes_a_registered_controller_class_and_refuses_an_unregister
 
 
 def test_a_callback_stops_the_run_with_study_stop_as_under_optimize():
+    """study.stop() in a callback ends the run after the running batch (trials 2 and 3, drawn and run together:
+    jobs=2), as under Optuna's optimize after the running trial; with jobs=1 after trial 2."""
     seen = []
 
     def cb(study, trial):
@@ -149,6 +153,10 @@ def test_a_callback_stops_the_run_with_study_stop_as_under_optimize():
 
     res = tune(Problem(controller="pd", scenarios=(1,), duration=2.0), n_trials=10, seed=1, callbacks=[cb],
                verdict=False)
+    assert seen == [0, 1, 2, 3] and len(res.study.trials) == 4 and res.interrupted
+    seen.clear()
+    res = tune(Problem(controller="pd", scenarios=(1,), duration=2.0), n_trials=10, seed=1, callbacks=[cb],
+               verdict=False, jobs=1)
     assert seen == [0, 1, 2] and len(res.study.trials) == 3 and res.interrupted
 
 

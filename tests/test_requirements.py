@@ -16,6 +16,7 @@ import yaml
 from optuna.trial import TrialState
 from oracles import is_feasible, named
 
+from tuning.objective import scenario_metrics
 from tuning.problem import Problem
 from tuning.requirements import (
     TUNER_MARGIN,
@@ -268,10 +269,10 @@ def test_stated_requirement_changes_which_trial_is_best(tmp_path, capsys):
     assert min(t.value for t in done1) < best1.value, "precondition: some infeasible trial scores better"
 
     # X just below the best's joint-1 RMS: the best then violates it
-    rms_best = best1.user_attrs["rms_s2"][0]
+    rms_best = scenario_metrics(best1, 2)["rms"][0]
     x = rms_best * (1 - 1e-6)
     tight = rms_tuner_bound(x)
-    expect_feasible2 = {t.number for t in feas1 if t.user_attrs["rms_s2"][0] <= tight}
+    expect_feasible2 = {t.number for t in feas1 if scenario_metrics(t, 2)["rms"][0] <= tight}
     assert best1.number not in expect_feasible2
     assert expect_feasible2, "precondition: another feasible trial of run 1 has a lower joint-1 RMS"
     expected_best2 = min((t for t in feas1 if t.number in expect_feasible2), key=lambda t: (t.value, t.number))
@@ -296,7 +297,7 @@ def test_stated_requirement_changes_which_trial_is_best(tmp_path, capsys):
     for a, b in zip(done1, done2, strict=True):  # the same gains, the same scores
         assert b.params == a.params
         assert b.value == pytest.approx(a.value, rel=1e-9)
-        assert b.user_attrs["rms_s2"] == pytest.approx(a.user_attrs["rms_s2"], rel=1e-9)
+        assert scenario_metrics(b, 2)["rms"] == pytest.approx(scenario_metrics(a, 2)["rms"], rel=1e-9)
     by_params = {tuple(sorted(t.params.items())): t for t in done2}
     excluded = by_params[tuple(sorted(best1.params.items()))]
     assert not is_feasible(excluded) and named(excluded)["s2_rms_1"] > 0
@@ -307,7 +308,7 @@ def test_stated_requirement_changes_which_trial_is_best(tmp_path, capsys):
     best2 = s2.best_trial
     assert best2.params != best1.params
     assert best2.params == expected_best2.params
-    assert best2.user_attrs["rms_s2"][0] <= x < best1.user_attrs["rms_s2"][0]
+    assert scenario_metrics(best2, 2)["rms"][0] <= x < scenario_metrics(best1, 2)["rms"][0]
     tuned2 = read_tuned(out2)
     assert tuned2["trial"] == best2.number and tuned2["meets_requirements"] is True
     assert tuned2["requirements_stated"] == [str(parse_requirement(req))]

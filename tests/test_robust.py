@@ -11,7 +11,7 @@ from model.scenarios import get_scenario
 from studies.compare import controller_runs
 from studies.robust import main as robust_main
 from tuning.gains_io import load_gains
-from tuning.objective import Objective
+from tuning.objective import Objective, scenario_metrics
 from tuning.robust import aggregate, draws
 from tuning.search import main as search
 from tuning.storage import open_storage
@@ -81,7 +81,7 @@ def test_robust_search_records_the_draws(tmp_path):
     best = best_feasible(complete(st))  # the exported trial is the best feasible one
     assert gf.tuned["trial"] == best.number
     assert best.value == pytest.approx(gf.tuned["value"], rel=1e-12)
-    assert gf.tuned["per_scenario"] == {4: pytest.approx(best.user_attrs["value_s4"], rel=1e-12)}
+    assert gf.tuned["per_scenario"] == {4: pytest.approx(scenario_metrics(best, 4)["value"], rel=1e-12)}
 
 
 def test_robust_study_writes_table_csv_and_png(tmp_path, capsys):

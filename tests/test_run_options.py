@@ -72,7 +72,8 @@ def test_help_shows_defaults(module, capsys):
     assert "DRIVE_" not in out  # readable placeholders, not dest names
 
 
-SEARCH_DEFAULTS = [("--trials", "200"), ("--controller", "bsmc"), ("--cost", "ise"), ("--workers", "1"),
+SEARCH_DEFAULTS = [("--trials", "240"), ("--controller", "bsmc"), ("--cost", "ise"), ("--workers", "1"),
+                   ("--jobs", "2"),
                    ("--heartbeat", "2.0"), ("--grace", "10.0"), ("--formulation", "ode"), ("--effort-weight", "0.0"),
                    ("--disturbance-scale", "1.0")]
 

@@ -27,6 +27,7 @@ import tuning.job as tune_mod
 from controllers import PDGains
 from controllers.closed_loop import SimulationError
 from tuning.gains_io import load_gains
+from tuning.objective import scenario_metrics
 from tuning.problem import Problem
 from tuning.search import SearchConfig, main, run_search
 from tuning.space import gains_to_params
@@ -102,7 +103,7 @@ def test_failed_replay_skips_the_table_and_exports_the_tuners_rows(tmp_path, mon
     # scenario 1 with PD: a convergence and an RMS bound per joint, valued as the trial itself read them
     assert sorted((r["metric"], r["joint"]) for r in rows) == [(m, j) for m in ("conv", "rms") for j in (1, 2, 3)]
     for r in rows:
-        assert r["value"] == pytest.approx(t.user_attrs[f"{r['metric']}_s1"][r["joint"] - 1])
+        assert r["value"] == pytest.approx(scenario_metrics(t, 1)[r["metric"]][r["joint"] - 1])
 
 
 # ---------------------------------------------------------------- 2. --timeout, end to end
@@ -132,9 +133,10 @@ def seeded_run(tmp_path, name, seed, n):
 
 
 def test_same_seed_replays_the_same_trials(tmp_path, capsys):
-    # 11 trials: the baseline and 9 random startup trials, then TPE's model-based suggestions are compared too
-    a, b, c = seeded_run(tmp_path, "a", 5, 11), seeded_run(tmp_path, "b", 5, 11), seeded_run(tmp_path, "c", 6, 3)
-    assert len(a) == 11
+    # the default (per-joint TPE, two at a time, each batch drawn while the one before runs): 16 trials, the
+    # baseline and random start-up draws, then the last batches drawn by the joints' TPEs from 10-12 trials
+    a, b, c = seeded_run(tmp_path, "a", 5, 16), seeded_run(tmp_path, "b", 5, 16), seeded_run(tmp_path, "c", 6, 3)
+    assert len(a) == 16
     assert a == b  # same parameters, values and states in the same order
     assert a[0][2] == c[0][2]  # both start from the baseline,
     assert [t[2] for t in c[1:]] != [t[2] for t in a[1:3]]  # then another seed samples other gains

@@ -91,13 +91,13 @@ def run_main(main, argv: list[str]) -> tuple[int, str]:
 
 # ---------------------------------------------------------------- studies.seeds
 # Scenario 1, BSMC, 6 trials: seed 1 finds nothing that meets `conv_1 <= 0.1 s` (the paper's gains take
-# 0.114 s), seeds 2 and 3 do, at different costs; the IAE cost makes the ise column the extra replay's.
-SEEDS = (1, 2, 3)
+# 0.114 s), seeds 3 and 5 do, at different costs; the IAE cost makes the ise column the extra replay's.
+SEEDS = (1, 3, 5)
 STATED_CONV_1 = 0.1  # s
-SEEDS_ARGV = ["--scenario", "1", "--controller", "bsmc", "--seeds", "1-3", "--trials", "6", "--cost", "iae",
+SEEDS_ARGV = ["--scenario", "1", "--controller", "bsmc", "--seeds", "1,3,5", "--trials", "6", "--cost", "iae",
               "--require", "peak=off", "--require", f"s1:conv_1<={STATED_CONV_1}"]
 SEED_COLUMNS = ["seed", "ise [rad^2 s]", "meets every requirement", "cost", "baseline cost", "worst conv [s]",
-                "baseline worst conv [s]", "worst rms [mrad]", "baseline worst rms [mrad]", "trial"]
+                "baseline worst conv [s]", "worst rms [mrad]", "baseline worst rms [mrad]", "trial", "trials [s]"]
 
 
 def replay_figures(loop, gains, seed: int) -> dict:
@@ -167,7 +167,7 @@ def seeds_run(tmp_path_factory, closed_loop):
 def test_seeds_rows_are_what_a_replay_of_each_seeds_gains_gives(seeds_run):
     rc, text, expected = seeds_run
     lines = text.splitlines()
-    assert lines[0].startswith("bsmc, scenarios 1, 6 trials per seed, cost iae;"), lines[0]
+    assert lines[0].startswith("bsmc, scenarios 1, 6 trials per seed with joints, 2 at a time, cost iae;"), lines[0]
     rows = read_table(lines[1:2 + len(SEEDS)], SEED_COLUMNS)
     assert [int(r["seed"]) for r in rows] == list(SEEDS)
     for r in rows:
@@ -213,21 +213,22 @@ def test_seeds_summary_is_the_median_and_range_of_the_replayed_figures(seeds_run
 
 
 def test_seeds_out_refuses_a_folder_with_a_seeds_storage(tmp_path):
-    (tmp_path / "s2.log").write_text("")
-    with pytest.raises(InputError, match=r"^--out: .*s2\.log exists"):
+    (tmp_path / "s3.log").write_text("")
+    with pytest.raises(InputError, match=r"^--out: .*s3\.log exists"):
         seeds.main(SEEDS_ARGV + ["--out", str(tmp_path)])
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["s2.log"]  # nothing created
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["s3.log"]  # nothing created
 
 
 # ---------------------------------------------------------------- studies.bench
 BENCH_TRIALS = 3
 BENCH_ARGV = ["--quick", "--repeat", "1", "--trials", str(BENCH_TRIALS), "--no-interpreted",
-              "--sections", "runs,sampled,requirements,tuning"]
+              "--sections", "runs,sampled,requirements,tuning,search"]
 TABLES = {  # section -> its columns
     "runs": ["formulation", "controller", "scenario", "jit", "build [s]", "median [ms]", "min [ms]", "max [ms]"],
     "sampled": ["what", "median [ms]", "min [ms]", "max [ms]"],
     "requirements": ["scenario", "what", "median [ms]", "min [ms]", "max [ms]", "ratio"],
     "tuning": ["storage", "trials", "wall [s]", "trials/s"],
+    "search": ["search", "trials", "seed", "wall [s]", "trials/s", "trials/s, last 1", "best feasible"],
 }
 
 
@@ -258,7 +259,9 @@ def test_bench_sections_print_the_named_sections_and_their_headlines_only(bench_
     tables, headline = bench_run
     assert set(headline) == {"build_bsmc_s", "run_bsmc_s2_ms_reduced", "run_bsmc_s2_ms_ode", "sampled_1khz_10s_ms",
                              "requirements_cost_ratio_s2", "requirements_cost_ratio_s3",
-                             "trials_per_s_default_storage"}
+                             "trials_per_s_default_storage",
+                             *(f"search_{BENCH_TRIALS}_{tag}_{what}" for tag in ("default", "tpe_jobs1")
+                               for what in ("trials_per_s", "trials_per_s_last_1", "best"))}
     runs = tables["runs"]
     assert sorted((r["formulation"], r["controller"], r["scenario"]) for r in runs) == sorted(
         (f, c, s) for f in ("reduced", "ode") for c in CONTROLLERS for s in ("1", "2"))
@@ -298,6 +301,20 @@ def test_bench_trials_per_s_is_trials_over_wall(bench_run):
     overlap(line, g4(journal["trials/s"]), "trials_per_s_default_storage against the journal row")
     overlap(line, ratio((BENCH_TRIALS, BENCH_TRIALS), g4(journal["wall [s]"])),
             "trials_per_s_default_storage against trials / wall")
+
+
+def test_bench_search_lines_are_its_table_cells(bench_run):
+    """The default search against the earlier default's sampler and loop: each line is its row's cell, and the
+    whole search's trials/s is trials over its wall time."""
+    tables, headline = bench_run
+    rows = tables["search"]
+    assert [r["search"].split(" (")[0] for r in rows] == ["default", "tpe, --jobs 1"]
+    for r, tag in zip(rows, ("default", "tpe_jobs1"), strict=True):
+        assert int(r["trials"]) == BENCH_TRIALS, r
+        overlap(g4(r["trials/s"]), ratio((BENCH_TRIALS, BENCH_TRIALS), g4(r["wall [s]"])), r["search"])
+        for what, col, read in (("trials_per_s", "trials/s", fixed), ("trials_per_s_last_1", "trials/s, last 1", fixed),
+                                ("best", "best feasible", g4)):
+            overlap(read(headline[f"search_{BENCH_TRIALS}_{tag}_{what}"]), g4(r[col]), f"{tag} {what}")
 
 
 def test_bench_run_and_sampled_headlines_are_their_table_cells(bench_run):

@@ -14,7 +14,8 @@ from controllers.closed_loop import ClosedLoop, SimulationError
 from studies.baselines.scipy_delta import NumpyDelta
 from tuning.cli import run_cli as cli_main
 from tuning.gains_io import GainsFile, GainsFileError, load_gains
-from tuning.objective import Objective
+from tuning.jointwise import JointwiseSampler
+from tuning.objective import Objective, scenario_metrics
 from tuning.search import main
 from tuning.space import SPACES, check_defaults_inside
 from tuning.storage import open_storage
@@ -83,7 +84,11 @@ def test_search_resumes_and_exports(tmp_path, capsys):
     assert gf.tuned["value"] == pytest.approx(best.value)
 
 
-def test_failing_simulation_does_not_stop_the_study(tmp_path, monkeypatch):
+@pytest.mark.parametrize("jobs", [1, 2])
+def test_failing_simulation_does_not_stop_the_study(tmp_path, monkeypatch, jobs):
+    """Every second simulation of a process fails: trials 1, 3 and 5. With --jobs 2 the one helper (a fork with its
+    own count) runs all six (the per-joint sampler's batches are drawn ahead, so this process only draws and
+    writes), and its failures reach the trials with their reason as this process's would."""
     real = ClosedLoop.run
     calls = {"n": 0}
 
@@ -97,15 +102,17 @@ def test_failing_simulation_does_not_stop_the_study(tmp_path, monkeypatch):
     monkeypatch.setattr(ClosedLoop, "run", flaky)
     url = journal(tmp_path)
     assert main(["--scenario", "1", "--trials", "6", "--storage", url, "--study", "f", "--controller", "pd",
-                 "--export", str(tmp_path / "f.yaml"), "--no-summary"]) == 0
+                 "--export", str(tmp_path / "f.yaml"), "--no-summary", "--jobs", str(jobs)]) == 0
     ts = trials_of(url, "f")
     assert len(ts) == 6
-    failed = [t for t in ts if t.state == TrialState.FAIL]
-    assert len(failed) == 3 and all("injected" in t.user_attrs["fail_reason"] for t in failed)
+    failed = [t.number for t in ts if t.state == TrialState.FAIL]
+    assert failed == [1, 3, 5]
+    assert all("injected" in ts[n].user_attrs["fail_reason"] for n in failed)
 
 
-SAMPLER_CLASSES = {"tpe": optuna.samplers.TPESampler, "cmaes": optuna.samplers.CmaEsSampler,
-                   "random": optuna.samplers.RandomSampler, "nsga2": optuna.samplers.NSGAIISampler}
+SAMPLER_CLASSES = {"joints": JointwiseSampler, "tpe": optuna.samplers.TPESampler,
+                   "cmaes": optuna.samplers.CmaEsSampler, "random": optuna.samplers.RandomSampler,
+                   "nsga2": optuna.samplers.NSGAIISampler}
 
 
 @pytest.mark.parametrize("sampler", list(SAMPLER_CLASSES))
@@ -129,7 +136,7 @@ def test_two_scenarios_sum_and_multi_objective(tmp_path, capsys):
     assert main(["--scenario", "1", "2", "--controller", "bsmc-lyap", "--trials", "3", "--storage", url,
                  "--study", "two", "--export", str(tmp_path / "two.yaml")]) == 0
     t = trials_of(url, "two")[0]
-    assert t.value == pytest.approx(t.user_attrs["value_s1"] + t.user_attrs["value_s2"])
+    assert t.value == pytest.approx(scenario_metrics(t, 1)["value"] + scenario_metrics(t, 2)["value"])
     out = capsys.readouterr().out
     assert "baseline" in out and "best" in out
     assert main(["--scenario", "1", "2", "--controller", "pd", "--trials", "4", "--multi-objective",
@@ -245,14 +252,24 @@ def keep_signal_handlers():
 
 def signal_at_draws(monkeypatch, plan: dict[int, int]):
     """Raise signal plan[n] in this process at the start of the n-th tracked run of a trial (1-based, counted
-    over the whole command), inside the simulation guard: the Ctrl-C lands at a known draw."""
+    over the whole command, its helper processes included), inside the simulation guard: the Ctrl-C lands at a
+    known draw. A helper (which ignores the signals: the command decides) sends it to this process instead."""
+    import multiprocessing as mp
+    import os
+
     real = Objective._run
-    calls = [0]
+    calls = mp.get_context("fork").Value("i", 0)  # shared with the forked helpers
+    me = os.getpid()
 
     def run(self, *a, **kw):
-        calls[0] += 1
-        if calls[0] in plan:
-            signal.raise_signal(plan[calls[0]])
+        with calls.get_lock():
+            calls.value += 1
+            n = calls.value
+        if n in plan:
+            if os.getpid() == me:
+                signal.raise_signal(plan[n])
+            else:
+                os.kill(me, plan[n])
         return real(self, *a, **kw)
 
     monkeypatch.setattr(Objective, "_run", run)
@@ -263,33 +280,47 @@ ROBUST_ARGS = ["--scenario", "1", "--controller", "pd", "--robust", "8", "--seed
                "--no-summary"]
 
 
-def test_a_second_ctrl_c_aborts_the_running_trial_inside_a_draw(tmp_path, monkeypatch, capsys, keep_signal_handlers):
-    """First Ctrl-C in trial 0's 3rd draw: stop after it. Second in its 6th: abort it there. Trial 0 (8 draws, the
-    baseline) is marked FAIL having completed 5 draws, nothing runs after it, nothing is exported, exit 1."""
+@pytest.mark.parametrize("jobs", [1, 2])
+def test_a_second_ctrl_c_aborts_the_running_trial_inside_a_draw(tmp_path, monkeypatch, capsys, keep_signal_handlers,
+                                                                jobs):
+    """First Ctrl-C at the 3rd draw: stop after the running trial; second at the 6th: abort it there. --jobs 1:
+    trial 0 (8 draws, the baseline) is marked FAIL having completed 5 draws. --jobs 2: trials 0 and 1 run at once
+    (in the two helpers, or here one after the other where there is no fork), both are aborted and marked FAIL.
+    Nothing runs after the abort, nothing is exported, exit 1."""
+    from tuning.batch import ABORTED, can_fork
+
     url = journal(tmp_path)
     signal_at_draws(monkeypatch, {3: signal.SIGINT, 6: signal.SIGINT})
-    rc = main([*ROBUST_ARGS, "--storage", url, "--study", "abort", "--export", str(tmp_path / "a.yaml")])
+    rc = main([*ROBUST_ARGS, "--jobs", str(jobs), "--storage", url, "--study", "abort",
+               "--export", str(tmp_path / "a.yaml")])
     err = capsys.readouterr().err
     assert rc == 1 and "stopping after the running trial" in err and "aborted" in err, err
     ts = trials_of(url, "abort")
-    assert [t.state for t in ts] == [TrialState.FAIL]  # nothing ran after the abort
-    assert ts[0].user_attrs["draws"] == 8 and ts[0].user_attrs["draws_completed"] == 5  # inside a draw, not after
+    assert [t.state for t in ts] == [TrialState.FAIL] * jobs  # nothing ran after the abort
+    if jobs == 2 and can_fork():
+        assert [t.user_attrs["fail_reason"] for t in ts] == [ABORTED] * 2
+    else:  # this process ran it: inside a draw, not after
+        assert ts[0].user_attrs["draws"] == 8 and ts[0].user_attrs["draws_completed"] == 5
     assert not (tmp_path / "a.yaml").exists()  # no complete trial: nothing to export
 
 
+@pytest.mark.parametrize("jobs", [1, 2])
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_one_ctrl_c_or_sigterm_stops_after_the_running_trial(tmp_path, monkeypatch, capsys, keep_signal_handlers,
-                                                            sig):
-    """A signal in the 4th draw of trial 2: trial 2 runs its 8 draws to the end, no trial 3 starts, the best so far
-    is exported, exit 1 (interrupted)."""
+                                                            sig, jobs):
+    """A signal at the 20th draw (8 a trial): with --jobs 1 in trial 2, which runs its 8 draws to the end; with
+    --jobs 2 in the batch of trials 2 and 3, which both finish. No trial starts after, the best so far is
+    exported, exit 1 (interrupted)."""
     url = journal(tmp_path)
-    calls = signal_at_draws(monkeypatch, {2 * 8 + 4: sig})
-    rc = main([*ROBUST_ARGS, "--storage", url, "--study", "stop", "--export", str(tmp_path / "s.yaml")])
+    calls = signal_at_draws(monkeypatch, {20: sig})
+    rc = main([*ROBUST_ARGS, "--jobs", str(jobs), "--storage", url, "--study", "stop",
+               "--export", str(tmp_path / "s.yaml")])
     err = capsys.readouterr().err
     assert rc == 1 and "stopping after the running trial" in err and "stopped on request" in err, err
     ts = trials_of(url, "stop")
-    assert [t.state for t in ts] == [TrialState.COMPLETE] * 3 and calls[0] == 3 * 8
-    assert load_gains(tmp_path / "s.yaml").tuned["trials_complete"] == 3
+    n = 4 if jobs == 2 else 3
+    assert [t.state for t in ts] == [TrialState.COMPLETE] * n and calls.value == n * 8
+    assert load_gains(tmp_path / "s.yaml").tuned["trials_complete"] == n
 
 
 def test_sigterm_from_outside_stops_after_the_running_trial(tmp_path, cli_env):

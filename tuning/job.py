@@ -32,7 +32,8 @@ from controllers.closed_loop import SimulationError
 from model import DeltaParams
 from model.errors import InputError, RunError
 
-from .objective import Objective
+from .batch import run_batches, start_helpers
+from .objective import Objective, scenario_metrics
 from .problem import Problem
 from .refine import check_refine, refine_search
 from .space import SPACES, gains_to_params, params_to_gains
@@ -50,16 +51,26 @@ from .study import (
     trial_seconds,
 )
 from .verdict import plain, verdict_rows, verdict_table
-from .workers import RunSpec, open_study, reap_stale, run_parallel, run_trials, trials_of_run
+from .workers import (
+    RunSpec,
+    open_study,
+    reap_stale,
+    reap_unlabelled,
+    run_parallel,
+    run_trials,
+    trials_of_run,
+    unlabelled,
+)
 
 
 @dataclass(frozen=True)
 class RunDefaults:
     """The defaults of a tuning run, shared by `tune` and every command that tunes (one table)."""
 
-    trials: int = 200
-    sampler: str | None = None  # tpe; nsga2 with several objectives
+    trials: int = 240  # in the wall time the 200 one-at-a-time trials of the earlier default took (docs/tuning.md)
+    sampler: str | None = None  # joints; nsga2 with several objectives
     workers: int = 1
+    jobs: int = 2  # trials drawn and evaluated at once by the command's own loop (two cores)
     refine: int = 0
     heartbeat: float = 2.0  # s, between worker heartbeats
     grace: float = 10.0  # s, without a heartbeat before a RUNNING trial counts as dead
@@ -94,7 +105,10 @@ class SearchConfig:
         help="stop after this many seconds (default: no limit): the search's trials, and a --refine after them "
              "(the search then gets what --refine-time leaves, by default half)"))
     sampler: str | None = field(default=RUN.sampler, metadata=_run(
-        "--sampler", choices=SAMPLERS, help="Optuna sampler (default tpe; nsga2 with --multi-objective)"))
+        "--sampler", choices=SAMPLERS,
+        help="Optuna sampler: joints (a TPE per joint, on that joint's share of the cost and its own requirements; "
+             "docs/tuning.md), tpe (one TPE on all gains), cmaes, random or nsga2 (default joints; nsga2 with "
+             "--multi-objective)"))
     seed: int | None = field(default=None, metadata=_run(
         "--seed", type=int,
         help="seed of the sampler, and of the random disturbance and the robust draws unless --disturbance-seed or "
@@ -113,6 +127,11 @@ class SearchConfig:
         "--no-summary", action="store_false", help="skip the baseline-against-best replay table"))
     workers: int = field(default=RUN.workers, metadata=_run(
         "--workers", type=int, metavar="N", help="worker processes on this machine (each its own integrator)"))
+    jobs: int = field(default=RUN.jobs, metadata=_run(
+        "--jobs", type=int, metavar="K",
+        help="trials drawn together, run by K-1 helper processes beside this one (with the joints sampler it "
+             "draws the next K meanwhile), told in order; with one worker (docs/tuning.md). --seed gives the "
+             "same trials for the same K, on any number of cores"))
     heartbeat: float = field(default=RUN.heartbeat, metadata=_run(
         "--heartbeat", type=float, metavar="S", help="seconds between worker heartbeats"))
     grace: float = field(default=RUN.grace, metadata=_run(
@@ -139,7 +158,8 @@ class SearchConfig:
         """Everything that can be checked before anything is created; the InputError names the field."""
         for name, ok, what in (("trials", self.trials >= 0, "0 or more"),
                                ("total", self.total is None or self.total >= 0, "0 or more"),
-                               ("workers", self.workers >= 1, "at least 1")):
+                               ("workers", self.workers >= 1, "at least 1"),
+                               ("jobs", self.jobs >= 1, "at least 1")):
             if not ok:
                 raise InputError(f"{name}: expected {what}, got {getattr(self, name)}", names=(name,))
         if not (self.heartbeat > 0 and self.grace > self.heartbeat):
@@ -177,7 +197,7 @@ def run_flags() -> dict[str, str]:
 
 
 def sampler_name(sampler: str | None, multi_objective: bool) -> str:
-    return sampler or ("nsga2" if multi_objective else "tpe")
+    return sampler or ("nsga2" if multi_objective else "joints")
 
 
 def check_sampler(name: str, multi_objective: bool) -> None:
@@ -288,7 +308,8 @@ def tuner_rows(obj: Objective, t: optuna.trial.FrozenTrial) -> list[dict]:
     rows = []
     for s in obj.scenarios:
         bnd = obj.bounds(s)
-        for metric, values in (("conv", t.user_attrs.get(f"conv_s{s}")), ("rms", t.user_attrs.get(f"rms_s{s}"))):
+        got = scenario_metrics(t, s)
+        for metric, values in (("conv", got.get("conv")), ("rms", got.get("rms"))):
             for j in range(3):
                 lim = float(bnd[metric][j])
                 if math.isfinite(lim) and values is not None:
@@ -416,14 +437,20 @@ def execute(cfg: SearchConfig, stop: GracefulStop, log: Callable[[str], None], c
                    n_params=3 * len(SPACES[cfg.controller]))
     study, storage = open_study(spec, storage=storage)  # with the worker-0 sampler
     shared = cfg.storage is not None
+    orphans: set[int] = set()
     if shared:
         reap_stale(study, storage, spec.grace)
+        orphans = unlabelled(study, storage)  # still so at the end: dead (reap_unlabelled)
     aware = "uses" if cfg.sampler_name in CONSTRAINT_AWARE else "ignores"
+    jobs = cfg.jobs if cfg.workers == 1 else 1  # several workers: each runs its trials one at a time
     log(f"study {name!r} in {display_url(cfg.storage) if shared else 'memory'}: {n_existing} trials so far; "
         f"running {n_run} more with {cfg.sampler_name} ({aware} the requirements as constraints)"
-        + (f" on {cfg.workers} worker processes" if cfg.workers > 1 else ""))
+        + (f" on {cfg.workers} worker processes" if cfg.workers > 1 else "")
+        + (f", {jobs} at a time" if jobs > 1 and n_run > 1 else ""))
 
     obj.baseline()  # the requirements, once, before the clock starts (the workers inherit them)
+    # forked before the progress bar, whose monitor thread would make a fork unsafe
+    helpers = start_helpers(obj, jobs - 1) if jobs > 1 and n_run > 1 else []
     bar = None
     if cfg.progress and n_run:
         import sys
@@ -437,12 +464,18 @@ def execute(cfg: SearchConfig, stop: GracefulStop, log: Callable[[str], None], c
         value, or sum of values, of a complete feasible trial)."""
         if bar is None:
             return
-        done = [(sum(t.values), t.number) for t in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
-                if feasible(t)]  # references, no copies
-        if done:
-            v, num = min(done)
-            bar.set_postfix_str(f"best feasible {v:.5g} (trial {num})", refresh=False)
+        # only the trials not looked at before: reading every trial's constraints after every trial grows with
+        # the study (a 2000-trial run)
+        for t in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,)):  # references, no copies
+            if t.number not in looked and feasible(t):
+                best_seen[:] = min(best_seen, [sum(t.values), t.number])
+            looked.add(t.number)
+        if best_seen[1] is not None:
+            bar.set_postfix_str(f"best feasible {best_seen[0]:.5g} (trial {best_seen[1]})", refresh=False)
         bar.update(n)
+
+    looked: set[int] = set()
+    best_seen: list = [math.inf, None]
 
     callbacks = tuple(callbacks)
     t0 = time.perf_counter()
@@ -465,11 +498,16 @@ def execute(cfg: SearchConfig, stop: GracefulStop, log: Callable[[str], None], c
             if missing > 0 and not interrupted and time.time() < deadline:
                 used[0] = n_run - missing  # slots a dead worker claimed but never used
                 interrupted = run_trials(study, storage, spec, claim, stop, progress, callbacks)
+        elif n_run and jobs > 1:
+            interrupted = run_batches(study, storage, spec, claim, stop, helpers, jobs, progress, callbacks)
         elif n_run:
             interrupted = run_trials(study, storage, spec, claim, stop, progress, callbacks)
         if shared:
             reap_stale(study, storage, spec.grace, run_id=spec.run_id)
+            reap_unlabelled(study, storage, orphans)
     finally:
+        for h in helpers:
+            h.close(kill=stop.aborted)
         if bar is not None:
             bar.close()
     wall = time.perf_counter() - t0
@@ -518,6 +556,7 @@ def tune(
     sampler: str | None = RUN.sampler,
     seed: int | None = None,
     workers: int = RUN.workers,
+    jobs: int = RUN.jobs,
     refine: int = RUN.refine,
     callbacks: Iterable[Callable] = (),
     progress: bool = False,
@@ -543,13 +582,18 @@ def tune(
         An Optuna storage URL (journal:PATH, sqlite:///PATH, postgresql://...); None: in memory.
     study_name : str, optional
         Default `problem.study_name()`.
-    sampler : {'tpe', 'cmaes', 'random', 'nsga2'}, optional
-        Default tpe (nsga2 with several objectives).
+    sampler : {'joints', 'tpe', 'cmaes', 'random', 'nsga2'}, optional
+        Default joints, a TPE per joint (nsga2 with several objectives).
     seed : int, optional
         The sampler's seed (the problem's own seeds are `Problem.disturbance_seed` and `robust_seed`). With one
-        worker on a fresh study, the same seed gives the same trials.
+        worker on a fresh study, the same seed (and `jobs`) gives the same trials.
     workers : int
         Worker processes (each its own integrators); more than one needs a storage they can all open.
+    jobs : int
+        With one worker: trials drawn together, run by `jobs` - 1 forked helpers beside this process (which,
+        with the default sampler, draws the next batch meanwhile), told in order. The trials depend on `seed`
+        and `jobs`, not on the cores; where no helper can be forked (another thread alive, not Linux) the
+        batch runs here, to the same values.
     refine : int
         IPOPT from the best N feasible trials after the search (0: off; docs/refine.md).
     callbacks : iterable of callables
@@ -579,8 +623,8 @@ def tune(
         raise InputError("workers: several worker processes need a storage they can all open (storage=...); "
                          "an in-memory study lives in this process only", names=("workers",))
     cfg = SearchConfig(problem, trials=n_trials, total=total, timeout=timeout, sampler=sampler, storage=storage,
-                       study=study_name, summary=verdict, workers=workers, heartbeat=heartbeat, grace=grace,
-                       seed=seed, progress=progress, refine=refine, refine_time=refine_time)
+                       study=study_name, summary=verdict, workers=workers, jobs=jobs, heartbeat=heartbeat,
+                       grace=grace, seed=seed, progress=progress, refine=refine, refine_time=refine_time)
     try:
         cfg.validate()
         mem = None

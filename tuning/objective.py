@@ -25,6 +25,7 @@ from model.errors import InputError
 from model.scenarios import LoopSettings, Scenario, get_scenario
 from model.trajectories import DEFAULT_TRAJECTORY
 
+from .jointwise import JOINT_VALUES
 from .requirements import (
     TUNER_BAND,
     TUNER_MARGIN,
@@ -40,6 +41,21 @@ from .space import suggest
 
 COSTS = ("ise", "iae", "itae")
 BASELINE_DT = 1e-3  # s, dense grid (shared with replay) on which the baseline's metrics are read (t = 0 included)
+
+
+METRICS = "metrics"  # trial user attribute: {"s<N>": {cost, value, effort, conv, rms}} per scenario
+SCENARIO_METRICS = ("cost", "value", "effort", "conv", "rms")
+
+
+def scenario_metrics(t: Any, scenario: int) -> dict[str, Any]:
+    """What a trial recorded for one scenario: cost, value and effort (the raw quadratures and the objective
+    term), conv (s per joint, None: never) and rms (rad per joint), the worst over robust draws. Reads the
+    one `metrics` attribute, or the `<metric>_s<N>` attributes a trial of an earlier version wrote; a metric
+    the trial did not record is missing from the dict."""
+    m = t.user_attrs.get(METRICS)
+    if isinstance(m, dict) and isinstance(m.get(f"s{scenario}"), dict):
+        return dict(m[f"s{scenario}"])
+    return {k: t.user_attrs[f"{k}_s{scenario}"] for k in SCENARIO_METRICS if f"{k}_s{scenario}" in t.user_attrs}
 
 
 class TrialFailed(RuntimeError):
@@ -60,6 +76,12 @@ class Evaluation:
     tau0: dict[int, list[float]]
     conv: dict[int, list[float | None]] = field(default_factory=dict)
     rms: dict[int, list[float]] = field(default_factory=dict)
+    joints: dict[int, list[float]] = field(default_factory=dict)  # per scenario: each joint's share of its term
+
+    @property
+    def joint_values(self) -> list[float]:
+        """Each joint's share of `value` (summed over the scenarios): what the per-joint sampler learns from."""
+        return [float(sum(v[j] for v in self.joints.values())) for j in range(3)] if self.joints else []
 
     @property
     def value(self) -> float:
@@ -226,11 +248,11 @@ class Objective:
         return r
 
     def evaluate(self, gains: Gains) -> Evaluation:
-        per, cost, eff, tau0, cons, convs, rmss = {}, {}, {}, {}, {}, {}, {}
+        per, cost, eff, tau0, cons, convs, rmss, joints = {}, {}, {}, {}, {}, {}, {}, {}
         dense = self.needs_dense
         self.draws_completed = 0  # runs finished so far in this evaluation (where an abort landed)
         for s in self.scenarios:
-            terms, cs, es = [], [], []
+            terms, cs, es, shares = [], [], [], []
             worst: dict[str, np.ndarray] = {}
             conv_w, rms_w = np.zeros(3), np.zeros(3)
             for sc, bnd in zip(self.scenario_draws(s), self.baseline()["bounds"][s], strict=True):
@@ -244,9 +266,12 @@ class Objective:
                 if not (math.isfinite(c) and math.isfinite(e)):
                     raise TrialFailed(f"scenario {s}: non-finite cost ({c}) or effort ({e})")
                 term = c
+                share = np.asarray(getattr(r, self.cost), float).copy()
                 if self.effort_weight > 0:
                     term += self.effort_weight * e / self.baseline()["effort"][s]
+                    share += self.effort_weight * np.asarray(r.effort, float) / self.baseline()["effort"][s]
                 terms.append(term)
+                shares.append(share)
                 cs.append(c)
                 es.append(e)
                 for metric, v in self._check(r, bnd).items():  # every draw must meet every requirement
@@ -254,6 +279,7 @@ class Objective:
                 conv_w = np.fmax(conv_w, np.where(np.isnan(r.convergence), np.inf, r.convergence))
                 rms_w = np.fmax(rms_w, r.rms_late)
             per[s] = aggregate(terms, self.robust_cvar)
+            joints[s] = [float(aggregate([sh[j] for sh in shares], self.robust_cvar)) for j in range(3)]
             cost[s], eff[s] = aggregate(cs, self.robust_cvar), float(np.mean(es))
             for metric, v in worst.items():
                 for j in range(3):
@@ -262,7 +288,7 @@ class Objective:
             convs[s] = [None if math.isinf(v) else float(v) for v in conv_w]
             rmss[s] = [float(v) for v in rms_w]
             tau0[s] = [float(v) for v in r.tau0]
-        return Evaluation(per, cost, eff, cons, tau0, convs, rmss)
+        return Evaluation(per, cost, eff, cons, tau0, convs, rmss, joints)
 
     def replay(self, gains: Gains, dt: float = 1e-3) -> dict[int, SimResult]:
         out = {}
@@ -299,12 +325,12 @@ class Objective:
         for key, v in ev.constraints.items():
             trial.set_constraint(key, v)
         constraints_list(trial, list(ev.constraints.values()))
-        for s in self.scenarios:
-            trial.set_user_attr(f"cost_s{s}", ev.cost[s])
-            trial.set_user_attr(f"value_s{s}", ev.per_scenario[s])
-            trial.set_user_attr(f"effort_s{s}", ev.effort[s])
-            trial.set_user_attr(f"conv_s{s}", ev.conv[s])
-            trial.set_user_attr(f"rms_s{s}", ev.rms[s])
+        # one attribute for all scenarios: every attribute is a storage write (a transaction on PostgreSQL)
+        trial.set_user_attr(METRICS, {f"s{s}": {"cost": ev.cost[s], "value": ev.per_scenario[s],
+                                                "effort": ev.effort[s], "conv": ev.conv[s], "rms": ev.rms[s]}
+                                      for s in self.scenarios})
+        if not multi_objective:
+            trial.set_user_attr(JOINT_VALUES, ev.joint_values)
         trial.set_user_attr("feasible", ev.feasible)
         if multi_objective:
             return [ev.per_scenario[s] for s in self.scenarios]

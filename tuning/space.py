@@ -10,6 +10,8 @@ from __future__ import annotations
 from collections.abc import Iterator, Mapping
 from typing import Any
 
+from optuna.distributions import FloatDistribution
+
 from controllers import CONTROLLERS, Gains, get_controller
 
 
@@ -35,6 +37,12 @@ SPACES: Mapping[str, dict[str, tuple[float, float]]] = _Spaces()
 
 def param_name(gain: str, joint: int) -> str:
     return f"{gain}_{joint + 1}"
+
+
+def distributions(controller: str) -> dict[str, FloatDistribution]:
+    """Parameter name -> its Optuna distribution: what `suggest` asks each trial for."""
+    return {param_name(g, j): FloatDistribution(lo, hi, log=True)
+            for g, (lo, hi) in SPACES[controller].items() for j in range(3)}
 
 
 def suggest(trial: Any, controller: str) -> Gains:

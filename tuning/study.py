@@ -17,11 +17,13 @@ from model import DeltaParams
 from model.errors import InputError
 
 from .gains_io import GainsFile
+from .jointwise import JointwiseSampler
+from .objective import scenario_metrics
 from .space import params_to_gains
 from .storage import display_url
 
-SAMPLERS = ("tpe", "cmaes", "random", "nsga2")
-CONSTRAINT_AWARE = ("tpe", "nsga2")  # CMA-ES and random sample blind to constraints
+SAMPLERS = ("joints", "tpe", "cmaes", "random", "nsga2")
+CONSTRAINT_AWARE = ("joints", "tpe", "nsga2")  # CMA-ES and random sample blind to constraints
 MULTI_OBJECTIVE = ("tpe", "nsga2", "random")
 
 
@@ -33,6 +35,11 @@ def derived_seed(seed: int | None, n_existing: int, worker: int = 0) -> int | No
 
 
 def make_sampler(name: str, seed: int | None, multi_objective: bool, n_params: int) -> optuna.samplers.BaseSampler:
+    if name == "joints":  # a TPE per joint (tuning/jointwise.py); single objective only
+        if multi_objective:
+            raise InputError("sampler: 'joints' is single-objective only (use tpe, nsga2 or random)",
+                             names=("sampler",))
+        return JointwiseSampler(seed=seed, n_startup_trials=10)
     if name == "tpe":
         return optuna.samplers.TPESampler(seed=seed, n_startup_trials=10, multivariate=True)
     if name == "cmaes":
@@ -109,7 +116,7 @@ def export(
     tuned = problem.tuned()
     tuned.update({
         "value": float(sum(trial.values)),
-        "per_scenario": {int(s): float(trial.user_attrs[f"value_s{s}"]) for s in problem.scenarios},
+        "per_scenario": {int(s): float(scenario_metrics(trial, s)["value"]) for s in problem.scenarios},
         "study": study.study_name,
         "storage": display_url(storage_url),  # the file is shared and committed: never the password
         "trial": int(trial.number),
@@ -196,5 +203,6 @@ class GracefulStop:
         first = not self.requested
         self.request()
         if first and not self.quiet:
-            print("\nstopping after the running trial (press Ctrl-C again to abort it)", file=sys.stderr, flush=True)
+            print("\nstopping after the running trial(s) (press Ctrl-C again to abort them)", file=sys.stderr,
+                  flush=True)
 

@@ -50,6 +50,7 @@ from model.dae import JitWarning
 from model.errors import RunError, RunWarning, one_line_warning
 
 from .objective import Objective, TrialFailed
+from .space import distributions
 from .storage import hide_password, open_storage
 from .study import GracefulStop, derived_seed, make_sampler
 
@@ -212,6 +213,26 @@ def reap_stale(study: optuna.Study, storage: BaseStorage, grace: float, run_id: 
     return n
 
 
+def unlabelled(study: optuna.Study, storage: BaseStorage) -> set[int]:
+    """The RUNNING trials that do not say whose they are (no `pid`, no `run_id`): taken by a process that died
+    before its labels, which follow the take within milliseconds (on an RDB storage only those of this tool's
+    studies are counted, as in reap_stale)."""
+    rdb = isinstance(storage, RDBStorage)
+    return {t.number for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,))
+            if "pid" not in t.user_attrs and "run_id" not in t.user_attrs and not rdb}
+
+
+def reap_unlabelled(study: optuna.Study, storage: BaseStorage, seen: set[int]) -> int:
+    """Mark FAIL the trials of `seen` (`unlabelled` at the start of a run) that are still unlabelled at its end,
+    seconds later: their taker is gone (reap_stale waits LABEL_WAIT for them, which a short run may not last)."""
+    if not seen:
+        return 0
+    study_id = storage.get_study_id_from_name(study.study_name)
+    still = seen & unlabelled(study, storage)
+    return sum(_fail(storage, study_id, t, f"{EXITED_PREFIX}: taken, but never labelled by its process")
+               for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)) if t.number in still)
+
+
 class Heartbeat:
     """Writes time.time() into the trial's `heartbeat` user attribute every `interval` s."""
 
@@ -258,9 +279,10 @@ def run_trials(study: optuna.Study, storage: BaseStorage, spec: RunSpec, claim: 
     ident = (("proc", process_identity()),) if beats else ()  # tells a reused pid from this process (reap_stale)
 
     attrs = {k: v for k, v in (("run_id", spec.run_id), ("host", host), ("pid", pid), *ident) if v is not None}
+    dists = distributions(obj.controller) if isinstance(obj, Objective) else None  # for a sampler that draws
 
     def one_trial() -> None:
-        trial = _ask(study, storage, attrs) if beats else study.ask()
+        trial = _ask(study, storage, attrs, dists) if beats else study.ask()
         number = trial.number
         for k, v in attrs.items():
             if trial.user_attrs.get(k) != v:
@@ -299,13 +321,29 @@ def run_trials(study: optuna.Study, storage: BaseStorage, spec: RunSpec, claim: 
     return stop.requested
 
 
-def _ask(study: optuna.Study, storage: BaseStorage, attrs: dict) -> optuna.Trial:
+def _ask(study: optuna.Study, storage: BaseStorage, attrs: dict, distributions: dict | None = None,
+         params: dict | None = None) -> optuna.Trial:
     """study.ask(), but a new trial is born RUNNING with `attrs` (who runs it) in one storage write, so that a
     worker killed at any moment leaves no RUNNING trial that does not say whose it is (ask writes the trial,
-    then each attribute). An enqueued trial (the baseline) is taken by ask as Optuna does: its attributes follow."""
-    if study.get_trials(deepcopy=False, states=(TrialState.WAITING,)):
-        return study.ask()
-    study.add_trial(optuna.trial.create_trial(state=TrialState.RUNNING, user_attrs=attrs))
+    then each attribute). With a sampler that draws without a trial (`draw`, the per-joint sampler) and the
+    trial's `distributions`, its parameters are in that write too (ask writes each one: a transaction each on
+    an RDB storage); `params`: drawn already (the batches drawn ahead, tuning/batch.py). An enqueued trial (the
+    baseline) is taken as Optuna's ask takes it (WAITING -> RUNNING, one write that only one process wins): its
+    attributes follow."""
+    waiting = study.get_trials(deepcopy=False, states=(TrialState.WAITING,))
+    if waiting:  # taken as Optuna's ask takes it, but never a new trial instead (ask creates one, unlabelled,
+        # when another process took the waiting trial first: a kill before its labels left it RUNNING unowned)
+        study_id = storage.get_study_id_from_name(study.study_name)
+        for t in waiting:
+            trial_id = storage.get_trial_id_from_study_id_trial_number(study_id, t.number)
+            with contextlib.suppress(optuna.exceptions.UpdateFinishedTrialError):  # finished meanwhile
+                if storage.set_trial_state_values(trial_id, state=TrialState.RUNNING):  # False: taken
+                    return optuna.Trial(study, trial_id)
+    draw = getattr(study.sampler, "draw", None)
+    if params is None:
+        params = draw(study, distributions) if draw is not None and distributions else {}
+    study.add_trial(optuna.trial.create_trial(state=TrialState.RUNNING, user_attrs=attrs, params=params,
+                                              distributions={n: distributions[n] for n in params}))
     mine = [t for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,))
             if all(t.user_attrs.get(k) == v for k, v in attrs.items())]
     number = max(t.number for t in mine)

@@ -14,6 +14,8 @@ Experiments (`all` runs every one, in this order):
 - journal: trials/s of a 200-trial BSMC study (scenario 2, TPE, seed 0) on the project's journal
   file against stock Optuna's JournalFileBackend; 1 worker in this process (--two-workers: and 2
   forked worker processes on one study).
+- coupling: BSMC, scenario 2: each gain of one joint doubled from the default gains in turn, and
+  the change of every joint's ISE and peak torque (why the default sampler tunes joint by joint).
 - default-gains: the grid search behind the default PD and backstepping gains (scenario 1 from home),
   ranked by the distance of the convergence times to the paper's.
 
@@ -37,6 +39,7 @@ from model.dae import jit_status
 from model.errors import InputError
 from studies.experiments.batching import exp_batching
 from studies.experiments.common import Config
+from studies.experiments.coupling import exp_coupling
 from studies.experiments.default_gains import exp_default_gains
 from studies.experiments.dense_output import exp_dense_output
 from studies.experiments.idas_options import exp_idas_options
@@ -45,8 +48,8 @@ from studies.experiments.journal import exp_journal
 from tuning.cli import ArgumentParser
 from tuning.tables import format_table
 
-__all__ = ["EXPERIMENTS", "Config", "exp_batching", "exp_default_gains", "exp_dense_output", "exp_idas_options",
-           "exp_jit_flags", "exp_journal", "header", "main", "selected"]
+__all__ = ["EXPERIMENTS", "Config", "exp_batching", "exp_coupling", "exp_default_gains", "exp_dense_output",
+           "exp_idas_options", "exp_jit_flags", "exp_journal", "header", "main", "selected"]
 
 EXPERIMENTS: dict[str, Callable[[Config], tuple[str, pd.DataFrame, list[str]]]] = {
     "jit-flags": exp_jit_flags,
@@ -54,6 +57,7 @@ EXPERIMENTS: dict[str, Callable[[Config], tuple[str, pd.DataFrame, list[str]]]] 
     "batching": exp_batching,
     "dense-output": exp_dense_output,
     "journal": exp_journal,
+    "coupling": exp_coupling,
     "default-gains": exp_default_gains,
 }
 

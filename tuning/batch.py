@@ -1,0 +1,296 @@
+"""Trials in batches: k trials drawn together, evaluated beside the drawing, told in trial order.
+
+The command's own loop (one process, `--workers 1`) asks the sampler for `jobs` trials
+in a row, so that each is drawn from the same finished trials, and hands them to helper
+processes (`Helper`: a forked copy of this process with its integrators, that only
+computes `Objective.evaluate(gains)`, a pure function of the gains), then records and
+tells them in trial order. With the per-joint sampler this process draws the next batch
+meanwhile (one helper runs the two trials of a batch in turn); with another sampler it
+evaluates the batch's first trial itself. The trials, and
+so the study, depend on `--seed` and `jobs` only: not on the number of cores, nor on
+which process finished first; without helpers (no fork on this platform, or another
+thread alive) the batch is evaluated here one trial after the other, to the same values.
+(A helper that dies fails the trial it ran, which changes what is drawn after it.)
+
+The command owns every trial (it labels them with its pid and beats their heartbeats);
+a helper writes nothing. A helper ignores Ctrl-C and SIGTERM, which the command
+handles: the first finishes the batch, the second aborts it (the helper is killed and
+its trial marked FAIL, as the command's own). A helper dies with the command (Linux:
+PR_SET_PDEATHSIG), and ends when its pipe closes.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import multiprocessing as mp
+import os
+import pickle
+import signal
+import socket
+import sys
+import threading
+from collections.abc import Callable
+from typing import Any
+
+import optuna
+from optuna.storages import BaseStorage
+from optuna.trial import TrialState
+
+from controllers import Gains
+
+from .objective import Objective, TrialFailed
+from .space import distributions, suggest
+from .study import GracefulStop
+from .workers import (
+    Heartbeat,
+    RunSpec,
+    _as_in_optimize,
+    _ask,
+    _die_with_parent,
+    _portable,
+    _stop_flag,
+    _tell,
+    process_identity,
+    reap_stale,
+)
+
+ABORTED = "aborted (a second Ctrl-C or SIGTERM): it was handed to a helper process"
+HELPER_DIED = "its helper process exited before finishing it"
+
+
+def can_fork() -> bool:
+    """Helpers are forked copies of this process (its integrators built): Linux, with no other thread alive (a
+    forked child would inherit any lock a thread holds)."""
+    return sys.platform.startswith("linux") and threading.active_count() == 1
+
+
+class Helper:
+    """A process that evaluates gain sets for the command: `submit(gains)`, then `result(stop)`."""
+
+    def __init__(self, objective: Objective) -> None:
+        ctx = mp.get_context("fork")
+        self._conn, child = ctx.Pipe()
+        self.proc = ctx.Process(target=_helper_main, args=(objective, child, os.getpid()), daemon=True)
+        self.proc.start()
+        child.close()
+
+    def submit(self, gains: Gains) -> bool:
+        """Hand it a gain set; False when it is gone (its pipe is closed)."""
+        try:
+            self._conn.send(gains)
+        except (OSError, ValueError):
+            return False
+        return True
+
+    def result(self, stop: GracefulStop) -> tuple[str, Any]:
+        """("ok", Evaluation), ("failed", reason) or ("error", pickled exception); ("died", reason) when the
+        process is gone. Waits inside `stop.simulating()`: a second Ctrl-C raises KeyboardInterrupt here."""
+        with stop.simulating():
+            while not self._conn.poll(0.05):
+                if not self.proc.is_alive():
+                    return "died", HELPER_DIED
+        try:
+            return self._conn.recv()
+        except (EOFError, OSError):
+            return "died", HELPER_DIED
+
+    @property
+    def alive(self) -> bool:
+        return self.proc.is_alive()
+
+    def close(self, kill: bool = False) -> None:
+        """End the helper: at once (`kill`, an abort), or when it has read the end of its pipe."""
+        if kill and self.proc.is_alive():
+            self.proc.kill()
+        with contextlib.suppress(OSError, ValueError):
+            if not kill:
+                self._conn.send(None)  # the end: it exits
+            self._conn.close()
+        self.proc.join(timeout=5)
+        if self.proc.is_alive():
+            self.proc.kill()
+            self.proc.join()
+
+
+def _helper_main(objective: Objective, conn, parent: int) -> None:
+    _die_with_parent(parent)
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, signal.SIG_IGN)  # the command handles them (and kills this process to abort)
+    while True:
+        try:
+            gains = conn.recv()
+        except (EOFError, OSError):
+            os._exit(0)
+        if gains is None:
+            os._exit(0)
+        try:
+            out: tuple[str, Any] = ("ok", objective.evaluate(gains))
+        except TrialFailed as exc:
+            out = ("failed", str(exc))
+        except Exception as exc:  # a bug: the command raises it once it has told the batch's trials
+            out = ("error", _portable(exc))
+        try:
+            conn.send(out)
+        except (EOFError, OSError):
+            os._exit(0)
+
+
+def start_helpers(objective: Objective, n: int) -> list[Helper]:
+    """n helpers, or none where they cannot be forked (the batch is then evaluated in this process, to the same
+    values), or as many as could be started (a fork refused: out of memory or processes)."""
+    helpers: list[Helper] = []
+    if n > 0 and can_fork():
+        for _ in range(n):
+            try:
+                helpers.append(Helper(objective))
+            except OSError:
+                break
+    return helpers
+
+
+def run_batches(study: optuna.Study, storage: BaseStorage, spec: RunSpec, claim: Callable[[], bool],
+                stop: GracefulStop, helpers: list[Helper], jobs: int, on_done: Callable[[], None] = lambda: None,
+                callbacks: tuple[Callable, ...] = ()) -> bool:
+    """Claim up to `jobs` slots, draw their trials, evaluate them at once (in `helpers`, and here), tell them in
+    order; repeat. Returns True when interrupted (as workers.run_trials).
+
+    With a sampler that draws without a trial (`draw`: the per-joint sampler) the next batch is drawn while the
+    helpers evaluate this one, from the trials finished before it (so one batch behind), and every trial of a
+    batch goes to a helper, in turn; otherwise a batch is drawn once the one before is told, and this process
+    evaluates its first trial. Either way the draws do not depend on the helpers: without them the batch is evaluated
+    here, one trial after the other, to the same values."""
+    obj = spec.objective
+    beats = spec.storage_url is not None
+    host, pid = socket.gethostname(), os.getpid()
+    ident = (("proc", process_identity()),) if beats else ()
+    attrs = {k: v for k, v in (("run_id", spec.run_id), ("host", host), ("pid", pid), *ident) if v is not None}
+    dists = distributions(obj.controller)
+    draw = getattr(study.sampler, "draw", None)
+    ahead = draw is not None
+    live = [h for h in helpers if h.alive]
+
+    def new_trial(params: dict | None) -> optuna.Trial:
+        if beats or params is not None:
+            trial = _ask(study, storage, attrs if beats else {}, dists, params)
+        else:
+            trial = study.ask()
+        for k, v in attrs.items():
+            if trial.user_attrs.get(k) != v:
+                trial.set_user_attr(k, v)
+        return trial
+
+    def claim_batch() -> int:
+        k = 0
+        while k < jobs and not stop.requested and claim():
+            k += 1
+        return k
+
+    running = [-1]  # the batch's trial being evaluated in this process (its draws are counted here)
+
+    def here(i: int, gains: Gains) -> tuple[str, Any]:
+        obj.draws_completed = 0
+        running[0] = i  # left set by an abort: the handler reads it
+        try:
+            with stop.simulating():
+                ev = obj.evaluate(gains)
+        except TrialFailed as exc:
+            running[0] = -1
+            return "failed", str(exc)
+        running[0] = -1
+        return "ok", ev
+
+    def finish(trial: optuna.Trial, outcome: tuple[str, Any]) -> None:
+        kind, what = outcome
+        number = trial.number
+        if kind == "ok":
+            frozen = _tell(study, trial, number, spec, values=obj.record(trial, what, spec.multi_objective))
+            if callbacks and frozen is not None:
+                with _as_in_optimize(study):
+                    for cb in callbacks:
+                        cb(study, frozen)
+                if _stop_flag(study) and not stop.requested:  # a second request would be an abort
+                    stop.request()
+            return
+        with contextlib.suppress(Exception):  # a trial another worker reaped meanwhile refuses its attributes
+            trial.set_user_attr("fail_reason", what)
+        _tell(study, trial, number, spec, state=TrialState.FAIL)
+
+    try:
+        if beats:
+            reap_stale(study, storage, spec.grace, live_run=spec.run_id)
+        k = claim_batch()
+        drawn = [draw(study, dists) for _ in range(k)] if ahead else [None] * k
+        while k:
+            trials = [new_trial(p) for p in drawn]
+            gains = [suggest(t, obj.controller) for t in trials]
+            outcomes: list[tuple[str, Any] | None] = [None] * k
+            errors: list[BaseException] = []
+            with contextlib.ExitStack() as beating:
+                if beats:
+                    for t in trials:
+                        beating.enter_context(Heartbeat(t, spec.heartbeat, spec.storage_url))
+                # drawn ahead: this process draws the next batch meanwhile, the helpers run all of this one (in
+                # turn: one helper takes both trials of a batch of two, while this process draws the next two)
+                first = 0 if ahead else 1
+                live[:] = [h for h in live if h.alive]
+                away = {i: live[(i - first) % len(live)] for i in range(first, k)} if live else {}
+                for i, h in list(away.items()):
+                    if not h.submit(gains[i]):  # gone while idle: its trials run here
+                        away = {j: g for j, g in away.items() if g is not h}
+                        if h in live:
+                            live.remove(h)
+                try:
+                    nk = claim_batch() if ahead else 0
+                    nxt = [draw(study, dists) for _ in range(nk)]  # from the trials finished before this batch
+                    dead: list[Helper] = []
+                    for i in range(k):
+                        if i in away and away[i] not in dead:
+                            outcomes[i] = away[i].result(stop)
+                            if outcomes[i][0] == "died":  # in this trial: the ones queued after it run here
+                                dead.append(away[i])
+                                live.remove(away[i])
+                    for i in range(k):  # no helper for it (or one that died first): here, in order
+                        if outcomes[i] is None:
+                            outcomes[i] = here(i, gains[i])
+                except BaseException as exc:  # the abort, or an error here: the batch's unfinished trials end FAIL
+                    mine = running[0]
+                    for h in away.values():
+                        h.close(kill=True)
+                        if h in live:
+                            live.remove(h)
+                    abort = isinstance(exc, KeyboardInterrupt)
+                    for i, t in enumerate(trials):
+                        if outcomes[i] is not None:
+                            continue
+                        if i == mine and abort:  # as workers.run_trials records it: how far it got
+                            with contextlib.suppress(Exception):
+                                t.set_user_attr("draws_completed", obj.draws_completed)
+                                t.set_user_attr("draws", obj.n_draws)
+                        why = (ABORTED if i in away else "aborted (a second Ctrl-C or SIGTERM)") if abort else \
+                            f"{type(exc).__name__}: {exc}"
+                        outcomes[i] = ("aborted", why)
+                    for t, outcome in zip(trials, outcomes, strict=True):
+                        with contextlib.suppress(Exception):  # the error, not a second one, goes on
+                            finish(t, outcome)
+                    raise
+            for i, (kind, what) in enumerate(outcomes):
+                if kind == "error":  # a bug in a helper: its trial fails with it, and the command stops on it
+                    errors.append(pickle.loads(what))
+                    outcomes[i] = ("failed", f"{type(errors[-1]).__name__}: {errors[-1]}")
+            for t, outcome in zip(trials, outcomes, strict=True):
+                finish(t, outcome)
+                on_done()
+            if errors:
+                raise errors[0]
+            if stop.requested:
+                break
+            if beats:
+                reap_stale(study, storage, spec.grace, live_run=spec.run_id)
+            if ahead:
+                k, drawn = nk, nxt
+            else:
+                k = claim_batch()
+                drawn = [None] * k
+    except KeyboardInterrupt:
+        return True
+    return stop.requested
