@@ -215,8 +215,9 @@ def reap_stale(study: optuna.Study, storage: BaseStorage, grace: float, run_id: 
 
 def unlabelled(study: optuna.Study, storage: BaseStorage) -> set[int]:
     """The RUNNING trials that do not say whose they are (no `pid`, no `run_id`): taken by a process that died
-    before its labels, which follow the take within milliseconds (on an RDB storage only those of this tool's
-    studies are counted, as in reap_stale)."""
+    before its labels, which follow the take within milliseconds. None on an RDB storage, where a trial of an
+    earlier version of the tool has no labels either and beats through Optuna's own heartbeat table (left to
+    reap_stale, as there)."""
     rdb = isinstance(storage, RDBStorage)
     return {t.number for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,))
             if "pid" not in t.user_attrs and "run_id" not in t.user_attrs and not rdb}
