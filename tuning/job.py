@@ -11,9 +11,7 @@ passes in (`GracefulStop`; the commands install its signal handlers).
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
-import logging
 import math
 import time
 import uuid
@@ -37,7 +35,15 @@ from .objective import Objective, scenario_metrics
 from .problem import Problem
 from .refine import check_refine, refine_search
 from .space import SPACES, gains_to_params, params_to_gains
-from .storage import DEFAULT_STORAGE, check_storage, display_url, open_storage, storage_path, study_names
+from .storage import (
+    DEFAULT_STORAGE,
+    check_storage,
+    display_url,
+    held_at_warning,
+    open_storage,
+    storage_path,
+    study_names,
+)
 from .study import (
     CONSTRAINT_AWARE,
     MULTI_OBJECTIVE,
@@ -211,23 +217,10 @@ def replay_violates(rows: list[dict] | None) -> bool:
     return any(r["verdict"] == "violated" for r in rows or [])
 
 
-@contextlib.contextmanager
-def _quiet(logger: str):
-    """Optuna's storages log a study's creation at INFO, Optuna's default verbosity. Only that one logger is held
-    at WARNING for the one call (Optuna's own verbosity, the level of its root logger, is never touched)."""
-    lg = logging.getLogger(logger)
-    old = lg.level
-    lg.setLevel(logging.WARNING)
-    try:
-        yield
-    finally:
-        lg.setLevel(old)
-
-
 def _create_study(storage, directions: list[StudyDirection], name: str) -> None:
     """Create the study through the storage's own call (optuna.create_study would log it), with its INFO line
     held back: a library call prints nothing. Raises DuplicatedStudyError when the name exists."""
-    with _quiet(type(storage).__module__):
+    with held_at_warning(type(storage).__module__):
         storage.create_new_study(directions, name)
 
 

@@ -20,8 +20,6 @@ drawn at random (from a stream of its own).
 
 from __future__ import annotations
 
-import contextlib
-import logging
 import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -35,6 +33,8 @@ from optuna.search_space import IntersectionSearchSpace
 from optuna.storages import InMemoryStorage
 from optuna.study import StudyDirection
 from optuna.trial import FrozenTrial, TrialState
+
+from .storage import held_at_warning
 
 JOINT_VALUES = "joint_values"  # user attribute: each joint's share of the trial's value, in joint order
 _JOINT = re.compile(r"^(?P<base>.+)_(?P<joint>[1-9][0-9]*)$")  # `<gain>_<joint>`, as tuning.space names them
@@ -78,7 +78,7 @@ class _Joint:
         """The study TPE draws from (a Study object per draw: a Study caches its trials for its sampler)."""
         if self.storage is None:
             self.storage = InMemoryStorage()
-            with _held_at_warning("optuna.storages._in_memory"):  # its creation is logged at INFO
+            with held_at_warning("optuna.storages._in_memory"):  # its creation is logged at INFO
                 self.storage.create_new_study([StudyDirection.MINIMIZE], "joint")
             study = self._study()
             for t in self.history:
@@ -238,14 +238,3 @@ class JointwiseSampler(BaseSampler):
     def sample_independent(self, study: optuna.Study, trial: FrozenTrial, param_name: str,
                            param_distribution: BaseDistribution) -> Any:
         return self._random.sample_independent(study, trial, param_name, param_distribution)
-
-
-@contextlib.contextmanager
-def _held_at_warning(logger: str):
-    lg = logging.getLogger(logger)
-    old = lg.level
-    lg.setLevel(logging.WARNING)
-    try:
-        yield
-    finally:
-        lg.setLevel(old)

@@ -49,6 +49,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import logging
 import os
 import re
 import shlex
@@ -234,6 +235,18 @@ class JournalLock:
     def __exit__(self, *exc) -> None:
         self.release()
 
+
+@contextlib.contextmanager
+def held_at_warning(logger: str) -> Iterator[None]:
+    """Optuna's storages log a study's creation at INFO, Optuna's default verbosity. Only that one logger is held
+    at WARNING for the call (Optuna's own verbosity, the level of its root logger, is never touched)."""
+    lg = logging.getLogger(logger)
+    old = lg.level
+    lg.setLevel(logging.WARNING)
+    try:
+        yield
+    finally:
+        lg.setLevel(old)
 
 def _warn(msg: str) -> None:
     warnings.warn(msg, RunWarning, stacklevel=3)
