@@ -26,7 +26,6 @@ import multiprocessing as mp
 import os
 import pickle
 import signal
-import socket
 import sys
 import threading
 from collections.abc import Callable
@@ -44,14 +43,13 @@ from .study import GracefulStop
 from .workers import (
     Heartbeat,
     RunSpec,
-    _as_in_optimize,
-    _ask,
     _die_with_parent,
     _portable,
-    _stop_flag,
     _tell,
-    process_identity,
+    after_tell,
     reap_stale,
+    take_trial,
+    trial_labels,
 )
 
 ABORTED = "aborted (a second Ctrl-C or SIGTERM): it was handed to a helper process"
@@ -161,23 +159,11 @@ def run_batches(study: optuna.Study, storage: BaseStorage, spec: RunSpec, claim:
     here, one trial after the other, to the same values."""
     obj = spec.objective
     beats = spec.storage_url is not None
-    host, pid = socket.gethostname(), os.getpid()
-    ident = (("proc", process_identity()),) if beats else ()
-    attrs = {k: v for k, v in (("run_id", spec.run_id), ("host", host), ("pid", pid), *ident) if v is not None}
+    attrs = trial_labels(spec)
     dists = distributions(obj.controller)
     draw = getattr(study.sampler, "draw", None)
     ahead = draw is not None
     live = [h for h in helpers if h.alive]
-
-    def new_trial(params: dict | None) -> optuna.Trial:
-        if beats or params is not None:
-            trial = _ask(study, storage, attrs if beats else {}, dists, params)
-        else:
-            trial = study.ask()
-        for k, v in attrs.items():
-            if trial.user_attrs.get(k) != v:
-                trial.set_user_attr(k, v)
-        return trial
 
     def claim_batch() -> int:
         k = 0
@@ -204,12 +190,7 @@ def run_batches(study: optuna.Study, storage: BaseStorage, spec: RunSpec, claim:
         number = trial.number
         if kind == "ok":
             frozen = _tell(study, trial, number, spec, values=obj.record(trial, what, spec.multi_objective))
-            if callbacks and frozen is not None:
-                with _as_in_optimize(study):
-                    for cb in callbacks:
-                        cb(study, frozen)
-                if _stop_flag(study) and not stop.requested:  # a second request would be an abort
-                    stop.request()
+            after_tell(study, frozen, callbacks, stop)
             return
         with contextlib.suppress(Exception):  # a trial another worker reaped meanwhile refuses its attributes
             trial.set_user_attr("fail_reason", what)
@@ -221,7 +202,7 @@ def run_batches(study: optuna.Study, storage: BaseStorage, spec: RunSpec, claim:
         k = claim_batch()
         drawn = [draw(study, dists) for _ in range(k)] if ahead else [None] * k
         while k:
-            trials = [new_trial(p) for p in drawn]
+            trials = [take_trial(study, storage, attrs, dists, beats, p) for p in drawn]
             gains = [suggest(t, obj.controller) for t in trials]
             outcomes: list[tuple[str, Any] | None] = [None] * k
             errors: list[BaseException] = []

@@ -276,18 +276,12 @@ def run_trials(study: optuna.Study, storage: BaseStorage, spec: RunSpec, claim: 
     after each trial, as Optuna's optimize would."""
     obj = spec.objective
     beats = spec.storage_url is not None  # an in-memory study has no other process to tell that it lives
-    host, pid = socket.gethostname(), os.getpid()
-    ident = (("proc", process_identity()),) if beats else ()  # tells a reused pid from this process (reap_stale)
-
-    attrs = {k: v for k, v in (("run_id", spec.run_id), ("host", host), ("pid", pid), *ident) if v is not None}
+    attrs = trial_labels(spec)
     dists = distributions(obj.controller) if isinstance(obj, Objective) else None  # for a sampler that draws
 
     def one_trial() -> None:
-        trial = _ask(study, storage, attrs, dists) if beats else study.ask()
+        trial = take_trial(study, storage, attrs, dists, beats)
         number = trial.number
-        for k, v in attrs.items():
-            if trial.user_attrs.get(k) != v:
-                trial.set_user_attr(k, v)
         try:
             with Heartbeat(trial, spec.heartbeat, spec.storage_url) if beats else contextlib.nullcontext():
                 values = obj(trial, spec.multi_objective, guard=stop.simulating())
@@ -301,13 +295,7 @@ def run_trials(study: optuna.Study, storage: BaseStorage, spec: RunSpec, claim: 
                 return  # it came from writing to the trial another worker had reaped meanwhile: said, go on
             raise
         else:
-            frozen = _tell(study, trial, number, spec, values=values)
-            if callbacks:
-                with _as_in_optimize(study):
-                    for cb in callbacks:
-                        cb(study, frozen)
-                if _stop_flag(study):  # a callback called study.stop(), as under Optuna's optimize
-                    stop.request()
+            after_tell(study, _tell(study, trial, number, spec, values=values), callbacks, stop)
 
     try:
         while not stop.requested:
@@ -320,6 +308,41 @@ def run_trials(study: optuna.Study, storage: BaseStorage, spec: RunSpec, claim: 
     except KeyboardInterrupt:
         return True
     return stop.requested
+
+
+def trial_labels(spec: RunSpec) -> dict:
+    """Who runs a trial: the run id, host and pid, and on a shared storage the process identity that tells a
+    reused pid from this process (reap_stale)."""
+    ident = (("proc", process_identity()),) if spec.storage_url is not None else ()
+    return {k: v for k, v in (("run_id", spec.run_id), ("host", socket.gethostname()), ("pid", os.getpid()), *ident)
+            if v is not None}
+
+
+def take_trial(study: optuna.Study, storage: BaseStorage, attrs: dict, distributions: dict | None, beats: bool,
+               params: dict | None = None) -> optuna.Trial:
+    """The next trial, labelled with `attrs`: born with them (and its gains) in one write on a shared storage
+    (`_ask`), as Optuna's ask makes it in memory (`params`, drawn already: created with them there too)."""
+    if beats or params is not None:
+        trial = _ask(study, storage, attrs if beats else {}, distributions, params)
+    else:
+        trial = study.ask()
+    for k, v in attrs.items():
+        if trial.user_attrs.get(k) != v:
+            trial.set_user_attr(k, v)
+    return trial
+
+
+def after_tell(study: optuna.Study, frozen: optuna.trial.FrozenTrial | None, callbacks: tuple[Callable, ...],
+               stop: GracefulStop) -> None:
+    """The callbacks, as Optuna's optimize calls them after a trial (None: the trial was reaped meanwhile, no
+    callback); a callback's study.stop() requests the graceful stop, once (a second request would abort)."""
+    if not callbacks or frozen is None:
+        return
+    with _as_in_optimize(study):
+        for cb in callbacks:
+            cb(study, frozen)
+    if _stop_flag(study) and not stop.requested:
+        stop.request()
 
 
 def _ask(study: optuna.Study, storage: BaseStorage, attrs: dict, distributions: dict | None = None,
