@@ -26,8 +26,6 @@ import multiprocessing as mp
 import os
 import pickle
 import signal
-import sys
-import threading
 from collections.abc import Callable
 from typing import Any
 
@@ -48,6 +46,7 @@ from .workers import (
     _tell,
     after_tell,
     reap_stale,
+    start_method,
     take_trial,
     trial_labels,
 )
@@ -57,9 +56,9 @@ HELPER_DIED = "its helper process exited before finishing it"
 
 
 def can_fork() -> bool:
-    """Helpers are forked copies of this process (its integrators built): Linux, with no other thread alive (a
-    forked child would inherit any lock a thread holds)."""
-    return sys.platform.startswith("linux") and threading.active_count() == 1
+    """Helpers are forked copies of this process (its integrators built), where workers.start_method forks
+    (Linux, with no other thread alive: a forked child would inherit any lock a thread holds)."""
+    return start_method() == "fork"
 
 
 class Helper:
@@ -163,7 +162,7 @@ def run_batches(study: optuna.Study, storage: BaseStorage, spec: RunSpec, claim:
     dists = distributions(obj.controller)
     draw = getattr(study.sampler, "draw", None)
     ahead = draw is not None
-    live = [h for h in helpers if h.alive]
+    live = list(helpers)  # the living ones, as of each batch
 
     def claim_batch() -> int:
         k = 0
