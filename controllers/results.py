@@ -7,6 +7,7 @@ the earliest time after which |e1| stays below 2 mrad; peak |tau| includes t = 0
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import casadi as ca
@@ -14,6 +15,7 @@ import numpy as np
 import pandas as pd
 
 from model.errors import InputError
+from model.motion import PickCycle
 
 QUAD_NAMES = ("ise", "iae", "itae", "effort", "excess")
 CONVERGENCE_BAND = 2e-3  # rad
@@ -26,7 +28,7 @@ SHOWN_METRICS = {
     "max_err_after_1s": ("max after 1 s [mrad]", 1e3), "convergence_time": ("conv [s]", 1.0),
     "peak_tau": ("peak tau_cmd [N m]", 1.0), "rms_tau_after_1s": ("rms tau after 1 s [N m]", 1.0),
     "chattering": ("chatter [N m/s]", 1.0), "chattering_cmd": ("chatter cmd [N m/s]", 1.0),
-    "cart_rms_mm": ("cart rms [mm]", 1.0),
+    "cart_rms_mm": ("cart rms [mm]", 1.0), "cart_peak_mm": ("cart peak [mm]", 1.0),
     "cart_rms_after_1s_mm": ("cart rms after 1 s [mm]", 1.0), "saturated_fraction": ("saturated [-]", 1.0),
 }
 
@@ -231,6 +233,10 @@ class SimResult(CostResult):
                 cols[f"theta_meas{j + 1}"] = meas[:, j]
         return pd.DataFrame(cols)
 
+    def motion(self) -> CycleMetrics:
+        """The motion metrics per cycle (settle, overshoot, cart_peak; `motion_metrics`) on the run's grid."""
+        return motion_metrics(self.t, self.p, self.p_ref, self.meta.get("trajectory"))
+
     def saturation_fraction(self) -> np.ndarray:
         """The fraction of the grid where |tau_cmd| exceeds the drive's tau_max.
 
@@ -282,10 +288,99 @@ class SimResult(CostResult):
             "chattering": tv,  # of the applied tau
             "chattering_cmd": tv_cmd,  # of what the law commands
             "cart_rms_mm": 1e3 * np.sqrt(np.mean(cart**2)),
+            "cart_peak_mm": 1e3 * np.max(cart),
             "cart_rms_after_1s_mm": 1e3 * cart_late,
             "saturated_fraction": self.saturation_fraction(),
         })
         return df
+
+
+PLACE_BAND = 1e-4  # m: settled within +-0.1 mm of the place point (the norm of the platform's distance to it)
+MOTION_METRICS = ("settle", "overshoot", "cart_peak")  # s, m, m: per cycle of a pick cycle (cart_peak: any path)
+
+
+@dataclass
+class CycleMetrics:
+    """The motion metrics of a run, per cycle of a pick cycle (docs/motion.md).
+
+    Parameters
+    ----------
+    place : numpy.ndarray
+        (K,) s, when the reference arrives at the place point in each complete cycle (its dwell ends in the run).
+    settle : numpy.ndarray
+        (K,) s after that arrival until the platform stays within `PLACE_BAND` of the place point to the end of
+        the dwell; NaN: not within the dwell.
+    overshoot : numpy.ndarray
+        (K,) m, the largest excursion past the place point along the last move's direction during the dwell.
+    cart_peak : numpy.ndarray
+        (K,) m, the peak Cartesian tracking error |p - p_ref| over each cycle (one entry, the whole run, for a
+        path that is not a pick cycle).
+    """
+
+    place: np.ndarray
+    settle: np.ndarray
+    overshoot: np.ndarray
+    cart_peak: np.ndarray
+
+    def worst(self) -> dict[str, float]:
+        """metric -> the worst cycle's value (settle NaN when a cycle did not settle; NaN with no cycle)."""
+        if not len(self.cart_peak):
+            return {m: math.nan for m in MOTION_METRICS}
+        settle = math.nan if (not len(self.settle) or np.isnan(self.settle).any()) else float(np.max(self.settle))
+        over = float(np.max(self.overshoot)) if len(self.overshoot) else math.nan
+        return {"settle": settle, "overshoot": over, "cart_peak": float(np.max(self.cart_peak))}
+
+    def to_pandas(self) -> pd.DataFrame:
+        """One row per cycle: cycle, place s, settle s, overshoot mm, cart_peak mm."""
+        n = len(self.cart_peak)
+        pad = lambda a: np.concatenate([a, np.full(n - len(a), np.nan)]) if len(a) < n else a  # noqa: E731
+        return pd.DataFrame({"cycle": np.arange(1, n + 1), "place [s]": pad(self.place), "settle [s]": pad(self.settle),
+                             "overshoot [mm]": 1e3 * pad(self.overshoot), "cart_peak [mm]": 1e3 * self.cart_peak})
+
+
+def motion_metrics(t: np.ndarray, p: np.ndarray, p_ref: np.ndarray, path, band: float = PLACE_BAND) -> CycleMetrics:
+    """The motion metrics of a run on the grid t (N,) from the platform position p and its reference (N, 3), m.
+
+    Parameters
+    ----------
+    t, p, p_ref : numpy.ndarray
+        The output grid (s) and the platform's actual and reference positions (m).
+    path : PickCycle or other
+        The run's trajectory; anything but a PickCycle has no place point (cart_peak over the run only).
+    band : float, optional
+        m, the settling band.
+
+    Returns
+    -------
+    CycleMetrics
+    """
+    cart = np.linalg.norm(p - p_ref, axis=1)
+    if not isinstance(path, PickCycle):
+        return CycleMetrics(np.zeros(0), np.zeros(0), np.zeros(0), np.array([float(np.max(cart))]))
+    eps = 1e-9
+    arrivals = path.place_arrivals(float(t[-1]) + eps)
+    lead = path.lead_in.duration
+    down = np.asarray(path.moves()[2].delta)
+    direction = down / max(float(np.linalg.norm(down)), 1e-300)  # past the place point: further along the move
+    place, settle, over, peak = [], [], [], []
+    for k, ta in enumerate(arrivals):
+        w = (t >= ta - eps) & (t <= ta + path.dwell + eps)
+        d = p[w] - path.place_point
+        dist = np.linalg.norm(d, axis=1)
+        outside = np.flatnonzero(~(dist <= band))
+        tw = t[w]
+        if outside.size == 0:
+            st = 0.0
+        elif outside[-1] + 1 < len(tw):
+            st = float(tw[outside[-1] + 1] - ta)
+        else:
+            st = math.nan
+        place.append(ta)
+        settle.append(max(st, 0.0) if math.isfinite(st) else st)
+        over.append(max(float(np.max(d @ direction)), 0.0))
+        c = (t >= lead + k * path.cycle_time - eps) & (t < lead + (k + 1) * path.cycle_time - eps)
+        peak.append(float(np.max(cart[c])) if c.any() else math.nan)
+    return CycleMetrics(np.array(place), np.array(settle), np.array(over), np.array(peak))
 
 
 def tracking(t: np.ndarray, e: np.ndarray, band: float = CONVERGENCE_BAND) -> tuple[np.ndarray, np.ndarray]:

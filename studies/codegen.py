@@ -35,11 +35,12 @@ import numpy as np
 from controllers import CONTROLLERS, Controller, Gains, get_controller
 from model import DeltaParams, DeltaRobot
 from model.errors import InputError
+from model.motion import PickCycle, TablePath
 from model.params import new_file_mode
 from model.robot import SINGULAR_COND
-from model.trajectories import DEFAULT_TRAJECTORY, check_trajectory, make_reference
+from model.trajectories import DEFAULT_TRAJECTORY, make_reference
 from tuning.cli import ArgumentParser, controller_arg, run_cli
-from tuning.gains_io import GainsFileError, load_gains
+from tuning.gains_io import GainsFileError, load_gains, recorded_trajectory
 from tuning.paths import check_output_dir
 
 # CasADi's code generator, for a drive: a header; no memory interface (with_mem would need casadi/mem.h and
@@ -157,11 +158,7 @@ class LawSpec:
         """
         gf = load_gains(path, controller=controller)
         tuned = dict(gf.tuned)
-        trajectory = tuned.get("trajectory", DEFAULT_TRAJECTORY)
-        try:
-            check_trajectory(trajectory)
-        except InputError as exc:
-            raise GainsFileError(f"{path}: tuned.trajectory: {exc}") from None
+        trajectory = recorded_trajectory(gf, path) or DEFAULT_TRAJECTORY
         settings = tuned.get("settings") or {}
         if not isinstance(settings, Mapping):
             raise GainsFileError(f"{path}: tuned.settings: expected a mapping of scenario -> settings")
@@ -406,12 +403,22 @@ def _gain_lines(spec: LawSpec, gains_input: bool) -> list[str]:
     return lines
 
 
+def _path_origin(trajectory) -> str:
+    if isinstance(trajectory, TablePath):
+        return (f"a quintic spline through the {len(trajectory.rows)} rows of {trajectory.source or 'a table'}, "
+                f"sha256 {trajectory.digest[:12]}..., held at the last row after {trajectory.end_time:g} s")
+    if isinstance(trajectory, PickCycle):
+        return "the pick-and-place cycle, docs/motion.md"
+    return "model/trajectories.py"
+
+
 def _tuned_lines(spec: LawSpec) -> list[str]:
     t = spec.tuned
     if not t:
         return ["  not tuned: the controller's default gains (docs/controllers.md, \"Gains\")"]
     keys = ("scenarios", "cost", "trajectory", "start", "duration", "max_torque", "trial", "trials_complete")
-    lines = [f"  {k}: {t[k]}" for k in keys if k in t]
+    lines = [f"  {k}: {t[k].get('name', t[k].get('kind')) if isinstance(t[k], Mapping) else t[k]}"
+             for k in keys if k in t]
     for s, d in (t.get("drive") or {}).items():
         lines.append(f"  drive in scenario {s}: " + (", ".join(f"{k}={v}" for k, v in d.items()) or "ideal"))
     for s, d in (t.get("settings") or {}).items():
@@ -512,7 +519,7 @@ def header_doc(spec: LawSpec, reference_input: bool = False, gains_input: bool =
     lines += _gain_lines(spec, gains_input)
     lines += ["", "REFERENCE" + (" (an input here; the example's samples follow this one):" if reference_input
                                  else ":"),
-              f"  trajectory {spec.trajectory} (model/trajectories.py), "
+              f"  trajectory {spec.trajectory} ({_path_origin(spec.trajectory)}), "
               + (f"soft start {spec.soft_start:g} s (quintic approach from home at rest)" if spec.soft_start
                  else "no soft start"),
               "  joint reference by the model's inverse kinematics; t = 0 is the reference's start."]

@@ -21,6 +21,7 @@ from controllers import CONTROLLERS
 from model.errors import InputError
 from model.params import write_text_atomic
 from model.scenarios import get_scenario
+from model.trajectories import DEFAULT_TRAJECTORY
 from tuning.cli import (
     REQUIREMENTS_GROUP,
     ArgumentParser,
@@ -29,9 +30,10 @@ from tuning.cli import (
     drive_overrides,
     parse_requirements,
     parse_scenario,
+    replay_path,
     run_cli,
 )
-from tuning.gains_io import load_gains
+from tuning.gains_io import load_gains, recorded_start, recorded_trajectory
 from tuning.paths import check_output_dir
 from tuning.storage import DEFAULT_STORAGE, display_url, open_storage, storage_default, storage_help, study_names
 from tuning.study import best_trial, feasible, pareto_front
@@ -57,6 +59,21 @@ def gain_sets(controllers: list[str], gains_paths: list[str]) -> list[tuple[str,
                              f"({' '.join(controllers)})")
         sets.append((gf.controller, Path(path).stem, path))
     return sets
+
+
+def recorded_path(gains_paths: list[str]) -> tuple:
+    """The gains file whose recorded path and start a comparison runs on where no flag says (they must agree),
+    as (GainsFile or None, its path)."""
+    files = [(load_gains(p), p) for p in gains_paths]
+    seen = {}
+    for gf, p in files:
+        seen.setdefault((str(recorded_trajectory(gf, p) or DEFAULT_TRAJECTORY), recorded_start(gf, p) or "home"),
+                        p)
+    if len(seen) > 1:
+        (k1, p1), (k2, p2) = list(seen.items())[:2]
+        raise InputError(f"--gains: {p1} was tuned on {k1[0]} from {k1[1]}, {p2} on {k2[0]} from {k2[1]}; give "
+                         "--trajectory and --start to compare them on one path")
+    return files[0] if files else (None, "")
 
 
 def controller_runs(controllers, scenarios, gains_paths, **run_options):
@@ -203,6 +220,7 @@ def main(argv: list[str] | None = None) -> int:
     add_run_options(ap)
     a = ap.parse_args(argv)
     reqs = parse_requirements(a.require, a.requirements)
+    replay_path(a, *recorded_path(a.gains))
     run_options = {"trajectory": a.trajectory, "start": a.start, "disturbance": a.disturbance, "seed": a.seed,
                    "disturbance_scale": a.disturbance_scale, "drive": drive_overrides(a)}
     controllers = list(dict.fromkeys(a.controllers))

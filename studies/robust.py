@@ -21,7 +21,15 @@ from model.errors import InputError
 from model.params import write_text_atomic
 from model.scenarios import get_scenario
 from model.trajectories import DEFAULT_TRAJECTORY
-from tuning.cli import ArgumentParser, add_run_options, controller_arg, drive_overrides, parse_scenario, run_cli
+from tuning.cli import (
+    ArgumentParser,
+    add_run_options,
+    controller_arg,
+    drive_overrides,
+    parse_scenario,
+    replay_path,
+    run_cli,
+)
 from tuning.gains_io import load_gains
 from tuning.paths import check_output_dir
 from tuning.robust import draws
@@ -106,8 +114,8 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     if a.samples < 1:
         raise InputError(f"--samples: expected at least 1, got {a.samples}")
-    if a.gains:
-        load_gains(a.gains, controller=a.controller)
+    gf = load_gains(a.gains, controller=a.controller) if a.gains else None
+    replay_path(a, gf, a.gains)
     check_output_dir(a.out, "--out")
     t0 = time.perf_counter()
     samples = robust_samples(a.controller, a.scenario, a.samples, a.seed, a.gains, a.duration, a.trajectory, a.start,

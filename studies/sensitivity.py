@@ -31,8 +31,8 @@ from model.disturbances import DisturbanceSpec
 from model.errors import InputError
 from model.params import write_text_atomic
 from model.scenarios import LoopSettings, Scenario, get_scenario
-from model.trajectories import DEFAULT_TRAJECTORY, TRAJECTORIES
-from tuning.cli import ArgumentParser, controller_arg, parse_scenario, run_cli
+from model.trajectories import DEFAULT_TRAJECTORY
+from tuning.cli import ArgumentParser, add_trajectory_options, controller_arg, parse_scenario, replay_path, run_cli
 from tuning.gains_io import load_gains
 from tuning.paths import check_output_dir
 from tuning.tables import format_table, to_markdown
@@ -370,8 +370,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--gains", help="gains YAML (default: the controller's default gains)")
     ap.add_argument("--scenario", type=parse_scenario, default=2, metavar="N",
                     help="1 nominal or 2 disturbed (3 and 4 are refused)")
-    ap.add_argument("--trajectory", default=DEFAULT_TRAJECTORY, choices=sorted(TRAJECTORIES), help="reference path")
-    ap.add_argument("--start", default="home", choices=START_POSES, help="start pose")
+    add_trajectory_options(ap, None, replay=True)
+    ap.add_argument("--start", default=None, choices=START_POSES,
+                    help="start pose (default: the gains YAML's recorded start, else home)")
     ap.add_argument("--duration", type=float, default=10.0, metavar="S", help="horizon [s], whole seconds")
     ap.add_argument("--fd-step", type=float, default=FD_STEP, metavar="H",
                     help="relative step of the central differences")
@@ -379,10 +380,11 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     t0 = time.perf_counter()
     _check_scenario(a.scenario)
-    gains, label = None, "default gains"
+    gains, label, gf = None, "default gains", None
     if a.gains:
         gf = load_gains(a.gains, controller=a.controller)  # an explicit --controller must match the file
         a.controller, gains, label = gf.controller, gf.gains, Path(a.gains).stem
+    replay_path(a, gf, a.gains)
     a.controller = a.controller or "bsmc"
     if not (math.isfinite(a.fd_step) and 0 < a.fd_step < 0.1):
         raise InputError(f"--fd-step: expected a relative step in (0, 0.1), got {a.fd_step!r}")

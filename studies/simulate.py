@@ -18,7 +18,7 @@ from model.dae import FORMULATIONS
 from model.errors import InputError, check_horizon
 from model.params import write_text_atomic
 from model.scenarios import get_scenario
-from model.trajectories import DEFAULT_TRAJECTORY, make_reference
+from model.trajectories import DEFAULT_TRAJECTORY, check_path, make_reference, trajectory_config
 from tuning.cli import (
     REQUIREMENTS_GROUP,
     ArgumentParser,
@@ -28,6 +28,7 @@ from tuning.cli import (
     drive_overrides,
     parse_requirements,
     parse_scenario,
+    replay_path,
     run_cli,
 )
 from tuning.gains_io import GainsFile, GainsFileError, load_gains
@@ -108,6 +109,8 @@ def simulate(
     settings = sc.settings.replace(formulation=formulation, trajectory=trajectory)
     robot = DeltaRobot(params)
     make_reference(trajectory, robot, settings.soft_start).check_reachable(robot, duration)
+    if not isinstance(trajectory, str):
+        check_path(trajectory, robot, duration)
     if settings.options is None:  # a single run reports what the solver said (tuning keeps it quiet)
         settings = settings.replace(options=dataclasses.replace(DEFAULT_OPTIONS, warnings=True))
     return run_loop(controller, gains, sc, duration=duration, dt=dt, start=start, params=params, settings=settings)
@@ -142,6 +145,7 @@ def main(argv: list[str] | None = None) -> int:
         gf = load_gains(a.gains, controller=a.controller)  # an explicit --controller must match the file
         a.controller = gf.controller
     a.controller = a.controller or "bsmc"
+    replay_path(a, gf, a.gains)
     rp = replay_conditions(a, gf)
     if gf is not None:
         note = tuned_conditions_differ(gf.tuned, a, rp.overrides)
@@ -246,8 +250,9 @@ def tuned_conditions_differ(tuned: dict, a, overrides: tuple[str, ...] = ()) -> 
     if "scenarios" in tuned and a.scenario not in tuned["scenarios"]:
         diffs.append(f"scenario {a.scenario} (tuned on {', '.join(map(str, tuned['scenarios']))})")
     for key in ("trajectory", "start"):
-        if key in tuned and tuned[key] != getattr(a, key):
-            diffs.append(f"{key} {getattr(a, key)} (tuned: {tuned[key]})")
+        if key in tuned and tuned[key] != trajectory_config(getattr(a, key)):
+            shown = tuned[key].get("name", tuned[key].get("kind")) if isinstance(tuned[key], dict) else tuned[key]
+            diffs.append(f"{key} {getattr(a, key)} (tuned: {shown})")
     tuned_scale = tuned.get("disturbance_scale", 1.0)  # older files: tuned at the scenario's own amplitude
     if tuned and tuned_scale != a.disturbance_scale:
         diffs.append(f"disturbance scale {a.disturbance_scale:g} (tuned: {tuned_scale:g})")

@@ -7,6 +7,7 @@ Exit codes: 0 success, 1 a run failed or was interrupted (any error at run time)
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import warnings
 from collections.abc import Callable
@@ -16,8 +17,9 @@ from controllers.closed_loop import START_POSES
 from model.dae import JitWarning
 from model.disturbances import DISTURBANCE_KINDS
 from model.errors import InputError, RunError, RunWarning, one_line_warning
+from model.robot import DeltaRobot
 from model.scenarios import SCENARIOS
-from model.trajectories import DEFAULT_TRAJECTORY, TRAJECTORIES
+from model.trajectories import DEFAULT_TRAJECTORY, TRAJECTORY_CHOICES, Trajectory, check_path, resolve_trajectory
 
 from .requirements import EXAMPLE, Requirement, load_requirements, parse_requirement
 
@@ -25,9 +27,10 @@ from .requirements import EXAMPLE, Requirement, load_requirements, parse_require
 def add_run_options(ap: argparse.ArgumentParser, seed: bool = True) -> None:
     """The options every simulating command shares; seed=False where the command has its own --seed."""
     g = ap.add_argument_group("run conditions")
-    g.add_argument("--trajectory", default=DEFAULT_TRAJECTORY, choices=sorted(TRAJECTORIES), help="reference path")
-    g.add_argument("--start", default="home", choices=START_POSES,
-                   help="home: at rest at (0, 0, -0.7) m; reference: on the reference at t = 0")
+    add_trajectory_options(g, None, replay=True)
+    g.add_argument("--start", default=None, choices=START_POSES,
+                   help="home: at rest at (0, 0, -0.7) m; reference: on the reference at t = 0 (default: the gains "
+                        "YAML's recorded start, else home)")
     g.add_argument("--disturbance", default="scenario", choices=("scenario",) + DISTURBANCE_KINDS,
                    help="replace the scenario's own joint-torque disturbance (scenario: keep it)")
     if seed:
@@ -35,6 +38,66 @@ def add_run_options(ap: argparse.ArgumentParser, seed: bool = True) -> None:
     g.add_argument("--disturbance-scale", type=float, default=1.0, metavar="FACTOR",
                    help="amplitude factor of the disturbance")
     add_drive_options(ap)
+
+
+PICK_FLAGS = {"cycle_time": "--cycle-time", "pick": "--pick", "dwell": "--dwell"}
+
+
+def add_trajectory_options(g, default: str | None = DEFAULT_TRAJECTORY, dest: str = "trajectory",
+                           replay: bool = False) -> None:
+    """--trajectory NAME|FILE.csv and the pick cycle's --cycle-time, --pick and --dwell (docs/motion.md).
+    replay: the command replays a gains YAML, whose recorded path is the default."""
+    when = ("default: the gains YAML's recorded path, else " + DEFAULT_TRAJECTORY) if replay else \
+        f"default: {default}"
+    g.add_argument("--trajectory", dest=dest, default=default, metavar="NAME|FILE.csv",
+                   help=f"reference path: {', '.join(TRAJECTORY_CHOICES)} (the pick-and-place cycle), or a CSV "
+                        f"file with columns t,x,y,z in s and m ({when})")
+    g.add_argument("--cycle-time", dest=f"{dest}_cycle_time", type=float, default=None, metavar="S",
+                   help="pick cycle: period in s, both dwells included (default 1.0)")
+    g.add_argument("--pick", dest=f"{dest}_pick", default=None, metavar="UP,ACROSS,DOWN",
+                   help="pick cycle: strokes in mm (default 25,305,25)")
+    g.add_argument("--dwell", dest=f"{dest}_dwell", type=float, default=None, metavar="S",
+                   help="pick cycle: rest at the place and at the pick point in s (default 0.1)")
+
+
+def replay_path(a: argparse.Namespace, gf=None, path: str = "") -> None:
+    """Set a.trajectory and a.start for a replay: the flags where given, else what the gains YAML `gf`
+    records, else figure8 from home (a path file is read and checked here)."""
+    from .gains_io import recorded_start, recorded_trajectory
+
+    a.trajectory = read_trajectory(a, recorded=recorded_trajectory(gf, path))
+    if a.start is None:
+        a.start = recorded_start(gf, path) or "home"
+
+
+def read_trajectory(a: argparse.Namespace, dest: str = "trajectory", recorded: object = None) -> Trajectory:
+    """The trajectory the options describe; `recorded` (a YAML's) where --trajectory is not given. A bad value
+    raises InputError naming the flag."""
+    pick = {"cycle_time": getattr(a, f"{dest}_cycle_time", None), "dwell": getattr(a, f"{dest}_dwell", None)}
+    strokes = getattr(a, f"{dest}_pick", None)
+    if strokes is not None:
+        try:
+            up, across, down = (float(v) * 1e-3 for v in str(strokes).split(","))
+        except ValueError:
+            raise InputError(f"--pick: expected UP,ACROSS,DOWN in mm, e.g. 25,305,25, got {strokes!r}") from None
+        pick.update(up=up, across=across, down=down)
+    value = getattr(a, dest)
+    if value is None:
+        value = recorded if recorded is not None else DEFAULT_TRAJECTORY
+    try:
+        traj = resolve_trajectory(value, "--trajectory", **pick)
+        if not isinstance(traj, str):  # at load, on the paper's robot (a run checks its own plant again)
+            check_path(traj, DeltaRobot(), math.inf)
+        return traj
+    except InputError as exc:
+        text = str(exc)
+        for field_name, flag in (("cycle_time", "--cycle-time"), ("dwell", "--dwell"),
+                                 ("up", "--pick"), ("across", "--pick"), ("down", "--pick")):
+            if text.startswith(f"{field_name}:") or text.startswith(f"{field_name},"):
+                text = flag + text[len(field_name):]
+        if text.startswith("trajectory"):
+            text = "--" + text
+        raise InputError(text) from None
 
 
 DRIVE_OPTIONS = {  # CLI flag -> (type, metavar, help); each overrides the scenario's own value

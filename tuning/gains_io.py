@@ -59,6 +59,31 @@ def _plain(obj: Any) -> Any:
     return obj
 
 
+def recorded_trajectory(gf: GainsFile | None, path: str | os.PathLike[str] = "") -> Any:
+    """The trajectory the YAML records (`tuned.trajectory`: a name, or a path's rows or pick cycle), checked;
+    None for no file or an older file without one. Raises GainsFileError naming the file and the key."""
+    from model.trajectories import resolve_trajectory
+
+    if gf is None or gf.tuned.get("trajectory") is None:
+        return None
+    try:
+        return resolve_trajectory(gf.tuned["trajectory"], "tuned.trajectory")
+    except InputError as exc:
+        text = str(exc)
+        raise GainsFileError(f"{path}: {text if text.startswith('tuned.') else 'tuned.trajectory: ' + text}") \
+            from None
+
+
+def recorded_start(gf: GainsFile | None, path: str | os.PathLike[str] = "") -> str | None:
+    """The start pose the YAML records (`tuned.start`), checked; None where it records none."""
+    from controllers.closed_loop import START_POSES
+
+    start = None if gf is None else gf.tuned.get("start")
+    if start is not None and start not in START_POSES:
+        raise GainsFileError(f"{path}: tuned.start: expected one of {', '.join(START_POSES)}, got {start!r}")
+    return start
+
+
 def load_gains(path: str | os.PathLike[str], controller: str | None = None) -> GainsFile:
     """Load and validate; `controller` is the one the caller expects (None: any)."""
     path = Path(path)

@@ -260,7 +260,15 @@ def _open_or_create(cfg: SearchConfig, storage, name: str) -> tuple[optuna.Study
         time.sleep(pause)  # polls the storage, which has no notification
         pause = min(2 * pause, 0.2)
     if old is not None and old != cc:
-        diff = ", ".join(f"{k}: {old.get(k)!r} -> {v!r}" for k, v in cc.items() if old.get(k) != v)
+        was, now = old.get("trajectory"), cc.get("trajectory")
+        if was != now and isinstance(now, dict) and now.get("kind") == "table":
+            src = now.get("source") or "the trajectory file"
+            before = (f"the path of {was.get('source') or 'a table'} (sha256 {str(was.get('sha256'))[:12]})"
+                      if isinstance(was, dict) and was.get("kind") == "table" else f"trajectory {was!r}")
+            raise InputError(f"study: {name!r} was created for {before}; {src} has changed since (sha256 "
+                             f"{str(now.get('sha256'))[:12]}); choose another study, or restore the file",
+                             names=("study",))
+        diff = ", ".join(f"{k}: {_shown(old.get(k))} -> {_shown(v)}" for k, v in cc.items() if old.get(k) != v)
         raise InputError(f"study: {name!r} was created for another objective ({diff}); choose another study",
                          names=("study",))
     n_existing = len(study.get_trials(deepcopy=False))
@@ -268,6 +276,11 @@ def _open_or_create(cfg: SearchConfig, storage, name: str) -> tuple[optuna.Study
     if n_existing == 0:  # a study made elsewhere, or whose creator died before its baseline
         study.enqueue_trial(baseline, user_attrs={"baseline": True})
     return study, n_existing
+
+
+def _shown(v) -> str:
+    """A config value for a message: a recorded path by its name, not its rows."""
+    return repr(v.get("name", v.get("kind"))) if isinstance(v, dict) and "kind" in v else repr(v)
 
 
 def search_time_limit(cfg: SearchConfig) -> float | None:

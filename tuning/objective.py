@@ -27,6 +27,7 @@ from model.trajectories import DEFAULT_TRAJECTORY
 
 from .jointwise import JOINT_VALUES
 from .requirements import (
+    MOTION,
     TUNER_BAND,
     TUNER_MARGIN,
     BaselineMetrics,
@@ -215,8 +216,9 @@ class Objective:
 
     @property
     def needs_dense(self) -> bool:
-        """A chatter requirement needs tau on a grid: those trials run with dense output."""
-        return any(np.isfinite(b["chatter"]).any() for bs in self.baseline()["bounds"].values() for b in bs)
+        """A chatter or motion requirement needs tau or p on a grid: those trials run with dense output."""
+        return any(np.isfinite(b[m]).any() for bs in self.baseline()["bounds"].values() for b in bs
+                   for m in ("chatter", *MOTION))
 
     # ---------------------------------------------------------------- scoring
     def _check(self, r, bnd: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -233,6 +235,9 @@ class Objective:
             if np.isfinite(bnd["chatter"]).any():
                 out["chatter"] = violation("chatter", r.chatter, tuner_bound("chatter", bnd["chatter"]),
                                            self.duration, bnd["chatter"])
+            for m in MOTION:  # read on the 1 ms grid of the dense run: no tuner margin beyond the grid's
+                if np.isfinite(bnd[m]).any():
+                    out[m] = violation(m, np.array([r.motion_worst[m]]), bnd[m], self.duration)
         return out
 
     def _run(self, gains: Gains, sc: Scenario, lim: np.ndarray, dense: bool):
@@ -245,6 +250,7 @@ class Objective:
         m = r.metrics()
         conv, rms = tracking(r.t, r.err, TUNER_BAND)
         r.convergence, r.rms_late, r.chatter = conv, rms, m["chattering"].to_numpy()
+        r.motion_worst = r.motion().worst()
         return r
 
     def evaluate(self, gains: Gains) -> Evaluation:
@@ -282,6 +288,10 @@ class Objective:
             joints[s] = [float(aggregate([sh[j] for sh in shares], self.robust_cvar)) for j in range(3)]
             cost[s], eff[s] = aggregate(cs, self.robust_cvar), float(np.mean(es))
             for metric, v in worst.items():
+                if metric in MOTION:  # one value per scenario
+                    if np.isfinite(v[0]):
+                        cons[f"s{s}_{metric}"] = float(v[0])
+                    continue
                 for j in range(3):
                     if np.isfinite(v[j]):
                         cons[f"s{s}_{metric}_{j + 1}"] = float(v[j])

@@ -30,12 +30,21 @@ from controllers.closed_loop import START_POSES
 from model.dae import FORMULATIONS
 from model.disturbances import DISTURBANCE_KINDS
 from model.errors import InputError
+from model.motion import PickCycle, TablePath
+from model.robot import DeltaRobot
 from model.scenarios import SCENARIOS, get_scenario
-from model.trajectories import DEFAULT_TRAJECTORY, TRAJECTORIES
+from model.trajectories import (
+    DEFAULT_TRAJECTORY,
+    Trajectory,
+    check_path,
+    resolve_trajectory,
+    trajectory_config,
+    trajectory_label,
+)
 
 from .cli import REQUIREMENTS_GROUP
 from .objective import COSTS, Objective
-from .requirements import REQUIREMENT_RULES, Requirement, check_scenarios, parse_requirement
+from .requirements import PICK_ONLY, REQUIREMENT_RULES, Requirement, check_scenarios, parse_requirement
 
 
 class ProblemError(InputError):
@@ -106,6 +115,18 @@ def _read_drive(a: argparse.Namespace, dest: str) -> dict:
     return drive_overrides(a)
 
 
+def _add_trajectory(g, dest: str, default) -> None:
+    from .cli import add_trajectory_options
+
+    add_trajectory_options(g, default, dest)
+
+
+def _read_trajectory(a: argparse.Namespace, dest: str) -> Trajectory:
+    from .cli import read_trajectory
+
+    return read_trajectory(a, dest)
+
+
 def _add_seed(flag: str, what: str) -> Callable:
     def add(g, dest: str, default) -> None:
         g.add_argument(flag, dest=dest, type=int, default=None, metavar="N",
@@ -138,8 +159,12 @@ class Problem:
         Requirements beyond the default "no worse than the default gains" (docs/requirements.md).
     max_torque : float, optional
         N m, a peak |tau_cmd| limit that replaces the peak requirement.
-    trajectory, start : str
-        The reference path, and the start pose ('home' at rest, or 'reference' on the path at t = 0).
+    trajectory : str, TablePath or PickCycle
+        The reference path: a name of `model.trajectories.TRAJECTORIES`, 'pick' (the pick-and-place cycle with
+        its defaults), a `PickCycle`, the path of a `t,x,y,z` CSV file (read and checked against the workspace
+        here; the rows are what the study keeps) or a `TablePath` (docs/motion.md).
+    start : str
+        The start pose ('home' at rest, or 'reference' on the path at t = 0).
     duration : float
         s, the horizon of every run (more than 1 s: the RMS after 1 s needs a window).
     disturbance : str
@@ -184,8 +209,9 @@ class Problem:
         "--max-torque", type=float, metavar="NM",
         help="peak |tau_cmd| limit in N m, replaces the peak requirement (default: the drive's tau_max where the "
              "scenario has one, else 1.002 x the baseline's peak per joint)"))
-    trajectory: str = field(default=DEFAULT_TRAJECTORY, metadata=option(
-        "--trajectory", choices=sorted(TRAJECTORIES), help="reference path"))
+    trajectory: Trajectory = field(default=DEFAULT_TRAJECTORY, metadata=option(  # a name, 'pick' or a CSV file
+        "--trajectory", "--cycle-time", "--pick", "--dwell", add=_add_trajectory, read=_read_trajectory,
+        config=lambda p, v: trajectory_config(v)))
     start: str = field(default="home", metadata=option(
         "--start", choices=START_POSES, help="home: at rest at (0, 0, -0.7) m; reference: on the reference at t = 0"))
     duration: float = field(default=10.0, metadata=option(  # s
@@ -252,9 +278,14 @@ class Problem:
                     and self.max_torque > 0):
                 raise ProblemError("max_torque", f"expected a positive torque in N m, got {self.max_torque!r}")
             set_("max_torque", float(self.max_torque))
-        if self.trajectory not in TRAJECTORIES:
-            raise ProblemError("trajectory", f"expected one of {', '.join(sorted(TRAJECTORIES))}, "
-                                             f"got {self.trajectory!r}")
+        try:
+            traj = resolve_trajectory(self.trajectory)
+            if isinstance(traj, TablePath | PickCycle):
+                check_path(traj, DeltaRobot(), self.duration)
+        except InputError as exc:
+            detail = str(exc)
+            raise ProblemError("trajectory", detail.removeprefix("trajectory: ")) from None
+        set_("trajectory", traj)
         if self.start not in START_POSES:
             raise ProblemError("start", f"expected one of {', '.join(START_POSES)}, got {self.start!r}")
         if self.disturbance not in ("scenario",) + DISTURBANCE_KINDS:
@@ -277,6 +308,10 @@ class Problem:
             check_scenarios(list(reqs), scen)
         except InputError as exc:
             raise ProblemError("requirements", str(exc)) from None
+        for r in reqs:
+            if r.metric in PICK_ONLY and r.bound is not None and not isinstance(traj, PickCycle):
+                raise ProblemError("requirements", f"{r} needs a place point: the pick cycle (trajectory 'pick'), "
+                                                   f"not {trajectory_label(traj)}")
         set_("requirements", reqs)
         if not isinstance(self.drive, Mapping):
             raise ProblemError("drive", f"expected a mapping of Drive fields, got {self.drive!r}")
@@ -326,7 +361,7 @@ class Problem:
         if self.requirements:
             name += "-req" + hashlib.sha1(";".join(map(str, self.requirements)).encode()).hexdigest()[:6]
         if self.trajectory != DEFAULT_TRAJECTORY:
-            name += f"-{self.trajectory}"
+            name += f"-{trajectory_label(self.trajectory)}"  # a table path by a hash of its rows
         if self.start != "home":
             name += f"-{self.start}"
         if self.disturbance != "scenario":
@@ -383,6 +418,8 @@ class _FrozenDict(dict):
 
 
 def _plain(v: Any) -> Any:
+    if isinstance(v, TablePath | PickCycle):
+        return trajectory_config(v)
     if isinstance(v, Mapping):
         return {k: _plain(x) for k, x in v.items()}
     if isinstance(v, tuple | list):

@@ -8,6 +8,11 @@ A requirement bounds one metric of one joint in one scenario:
 | rms | RMS of e1 over t >= 1 s | rad |
 | peak | peak abs(tau_cmd), t = 0 included | N m |
 | chatter | total variation of tau per second over t >= 1 s | N m/s |
+| settle | pick cycle: time from arrival at the place point until within +-0.1 mm to the end of the dwell | s |
+| overshoot | pick cycle: largest excursion past the place point during the dwell | mm |
+| cart_peak | peak Cartesian tracking error over the cycle (any path: over the run) | mm |
+
+The motion metrics (docs/motion.md) are one value per scenario, the worst cycle's, with no default bound.
 
 The defaults say "no worse than the baseline" (the controller's default gains, same
 scenario, same start): conv at most the baseline's + 1 ms (none where the baseline
@@ -41,7 +46,13 @@ METRICS = {  # name -> (what, SI unit, accepted unit suffixes and their power of
     "rms": ("RMS error after 1 s", "rad", {"": 0, "rad": 0, "mrad": -3, "urad": -6}),
     "peak": ("peak |tau_cmd|", "N m", {"": 0, "nm": 0}),
     "chatter": ("chattering after 1 s", "N m/s", {"": 0, "nm/s": 0}),
+    # motion metrics (docs/motion.md): one value per scenario, the worst cycle's; no default bound
+    "settle": ("settling time at the place point (+-0.1 mm)", "s", {"": 0, "s": 0, "ms": -3}),
+    "overshoot": ("overshoot at the place point", "m", {"": -3, "mm": -3, "um": -6, "m": 0}),
+    "cart_peak": ("peak Cartesian tracking error", "m", {"": -3, "mm": -3, "um": -6, "m": 0}),
 }
+MOTION = ("settle", "overshoot", "cart_peak")  # Cartesian, per scenario (no joint); a bare number is mm
+PICK_ONLY = ("settle", "overshoot")  # need a place point: the pick cycle
 REQUIREMENT_RULES = "no-worse-than-baseline/1"  # recorded in a study's config: a study from other rules is refused
 CONV_SLACK = 1e-3  # s, on the baseline's convergence time
 TIME_EPS = 1e-9  # s, rounding of grid times in comparisons
@@ -55,7 +66,7 @@ TUNER_MARGIN = {"conv_band_abs": 2e-6, "rms": 1e-3, "rms_abs": 5e-7, "peak": 5e-
 TUNER_BAND = CONVERGENCE_BAND - TUNER_MARGIN["conv_band_abs"]  # rad, the tuner's convergence band
 
 _SYNTAX = re.compile(
-    r"^\s*(?:s(?P<scenario>\d+):)?(?P<metric>[a-z]+)(?:_(?P<joint>\d+))?\s*"
+    r"^\s*(?:s(?P<scenario>\d+):)?(?P<metric>[a-z]+(?:_[a-z]+)*)(?:_(?P<joint>\d+))?\s*"
     r"(?:(?P<op><=)\s*(?P<value>[-+0-9.eE]+|inf)\s*(?P<unit>[a-zA-Z/ ]*)|=\s*(?P<off>off))\s*$"
 )
 EXAMPLE = "e.g. 'rms<=0.2mrad', 'conv<=0.3', 's2:conv_1<=0.15s', 'peak<=30', rms=off (quoted in a shell)"
@@ -77,9 +88,10 @@ class Requirement:
     def __str__(self) -> str:
         head = (f"s{self.scenario}:" if self.scenario is not None else "") + self.metric
         head += f"_{self.joint}" if self.joint is not None else ""
-        return f"{head}=off" if self.bound is None else f"{head}<={self.bound!r}"  # repr: reparses exactly
+        unit = "m" if METRICS[self.metric][1] == "m" else ""  # a bare length is mm: say the SI unit
+        return f"{head}=off" if self.bound is None else f"{head}<={self.bound!r}{unit}"  # repr: reparses exactly
 
-    def applies(self, scenario: int, joint: int) -> bool:
+    def applies(self, scenario: int, joint: int | None) -> bool:
         return self.scenario in (None, scenario) and self.joint in (None, joint)
 
 
@@ -100,6 +112,9 @@ def parse_requirement(text: str, source: str = "requirements") -> Requirement:
     if metric not in METRICS:
         raise RequirementError(f"{source}: {text!r}: unknown metric {metric!r}, expected one of {', '.join(METRICS)}")
     joint = _number(m["joint"])
+    if joint is not None and metric in MOTION:
+        raise RequirementError(f"{source}: {text!r}: {metric} is one Cartesian value per scenario, not per joint "
+                               f"(write {metric}<=..., without _{m['joint']})")
     if joint is not None and joint not in (1, 2, 3):
         raise RequirementError(f"{source}: {text!r}: joint {m['joint'] if joint == -1 else joint} does not exist, "
                                "expected 1, 2 or 3")
@@ -180,10 +195,11 @@ def bounds(base: BaselineMetrics, scenario: int, reqs: list[Requirement], tau_ma
                  else np.full(3, float(tau_max)) if tau_max is not None
                  else PEAK_FACTOR * np.asarray(base.peak)),
         "chatter": np.full(3, np.nan),
+        **{m: np.full(1, np.nan) for m in MOTION},
     }
     for r in reqs:  # in order: a later statement wins
-        for j in range(3):
-            if r.applies(scenario, j + 1):
+        for j in range(len(out[r.metric])):
+            if r.applies(scenario, None if r.metric in MOTION else j + 1):
                 out[r.metric][j] = np.nan if r.bound is None else r.bound
     return out
 
@@ -203,6 +219,8 @@ def violation(metric: str, value: np.ndarray, bound: np.ndarray, horizon: float,
     (NaN bound: no requirement, NaN out). A joint that never converges counts as converging after
     the horizon, so it violates any bound."""
     v = np.asarray(value, float)
+    if metric == "settle":  # not settled within the dwell: as if it settled a horizon later
+        v = np.where(np.isnan(v), horizon + 1.0, v - TIME_EPS)
     if metric == "conv":  # on the time grid: 8.238 + 1e-3 is 8.238999..., which 8.239 must meet
         v = np.where(np.isnan(v), horizon + 1.0, v - TIME_EPS)
     return (v - bound) / (bound if scale is None else scale)
@@ -210,11 +228,11 @@ def violation(metric: str, value: np.ndarray, bound: np.ndarray, horizon: float,
 
 def verdict(metric: str, value: float, base: float, bound: float) -> str:
     """better / worse than the baseline, or violated (beyond the bound); '-' where nothing is compared."""
-    never = math.isnan(value) if metric == "conv" else False
-    eps = TIME_EPS if metric == "conv" else 0.0
+    never = math.isnan(value) if metric in ("conv", "settle") else False
+    eps = TIME_EPS if metric in ("conv", "settle") else 0.0
     if math.isfinite(bound) and (never or value > bound + eps):
         return "violated"
-    if metric == "conv" and (never or math.isnan(base)):
+    if metric in ("conv", "settle") and (never or math.isnan(base)):
         return "same" if never and math.isnan(base) else "worse" if never else "better"
     if any(math.isnan(x) for x in (value, base)):
         return "-"

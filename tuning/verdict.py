@@ -13,13 +13,15 @@ import numpy as np
 import pandas as pd
 
 from controllers import Gains
+from model.motion import PickCycle
 
 from .objective import Objective
-from .requirements import METRICS, BaselineMetrics, bounds, verdict
+from .requirements import METRICS, MOTION, BaselineMetrics, bounds, verdict
 
 # metric -> (column in SimResult.metrics(), shown unit, factor from SI)
 SHOWN = {"conv": ("convergence_time", "s", 1.0), "rms": ("rms_err_after_1s", "mrad", 1e3),
-         "peak": ("peak_tau", "N m", 1.0), "chatter": ("chattering", "N m/s", 1.0)}
+         "peak": ("peak_tau", "N m", 1.0), "chatter": ("chattering", "N m/s", 1.0),
+         "settle": ("settle", "s", 1.0), "overshoot": ("overshoot", "mm", 1e3), "cart_peak": ("cart_peak", "mm", 1e3)}
 
 
 def verdict_rows(obj: Objective, gains: Gains, label: str = "best") -> list[dict]:
@@ -32,6 +34,23 @@ def verdict_rows(obj: Objective, gains: Gains, label: str = "best") -> list[dict
                      "baseline": cb, label: cg, "bound": math.nan, "verdict": verdict(obj.cost, cg, cb, math.inf)})
         rows += metric_rows(runs[s].metrics(), base_runs[s].metrics(), s, list(obj.requirements),
                             obj.scenario(s).drive.tau_max, obj.max_torque, label)
+        rows += motion_rows(runs[s], base_runs[s], s, list(obj.requirements), label)
+    return rows
+
+
+def motion_rows(run, base, scenario: int, reqs: list, label: str = "best") -> list[dict]:
+    """The motion metrics of one scenario (the worst cycle's): all three on a pick cycle, else those required."""
+    bnd = bounds(BaselineMetrics((0, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0)), scenario, reqs, None, None)
+    mg, mb = run.motion().worst(), base.motion().worst()
+    pick = isinstance(run.meta.get("trajectory"), PickCycle)
+    rows = []
+    for metric in MOTION:
+        lim = float(bnd[metric][0])
+        if not (pick or math.isfinite(lim)):
+            continue
+        rows.append({"scenario": scenario, "metric": metric, "joint": "all", "unit": METRICS[metric][1],
+                     "baseline": mb[metric], label: mg[metric], "bound": lim,
+                     "verdict": verdict(metric, mg[metric], mb[metric], lim)})
     return rows
 
 
@@ -41,6 +60,8 @@ def metric_rows(mg: pd.DataFrame, mb: pd.DataFrame, scenario: int, reqs: list, t
     bnd = bounds(BaselineMetrics.from_metrics(mb), scenario, reqs, tau_max, max_torque)
     rows = []
     for metric in METRICS:
+        if metric in MOTION:
+            continue
         col = SHOWN[metric][0]
         for j in range(3):
             b, v, lim = float(mb[col].iloc[j]), float(mg[col].iloc[j]), float(bnd[metric][j])
@@ -62,7 +83,7 @@ def verdict_table(rows: list[dict], label: str = "best") -> pd.DataFrame:
         unit, f = (SHOWN[m][1], SHOWN[m][2]) if m in SHOWN else (r["unit"], 1.0)
 
         def show(v, m=m, f=f):
-            if m == "conv" and isinstance(v, float) and math.isnan(v):
+            if m in ("conv", "settle") and isinstance(v, float) and math.isnan(v):
                 return "never"
             return f"{v * f:.4g}"
 
@@ -90,7 +111,9 @@ def violations_text(named: dict[str, float], n: int = 3) -> str:
     worst = sorted(((v, k) for k, v in named.items() if v > 0), reverse=True)[:n]
     parts = []
     for v, key in worst:
-        s, metric, j = key.split("_")
-        parts.append(f"{METRICS[metric][0]} of joint {j} in scenario {s.removeprefix('s')} exceeds its bound "
+        s, rest = key.split("_", 1)
+        metric, _, j = rest.rpartition("_") if rest[-1].isdigit() else (rest, "", "")
+        who = f" of joint {j}" if j else ""
+        parts.append(f"{METRICS[metric][0]}{who} in scenario {s.removeprefix('s')} exceeds its bound "
                      f"by {100 * v:.3g} %")
     return "; ".join(parts) if parts else "none"
