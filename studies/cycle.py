@@ -67,13 +67,18 @@ class CycleRun:
     failed: str
 
 
+def horizon(cycle: PickCycle, cycles: int) -> float:
+    """s: the lead-in and `cycles` cycles, rounded up to whole ms (a sampled loop runs whole samples)."""
+    return math.ceil(1e3 * (cycle.lead_in.duration + cycles * cycle.cycle_time) - 1e-6) / 1e3
+
+
 def run_cycle(controller: str, gains: Gains | None, cycle: PickCycle, scenario: int, cycles: int = 3,
               requirements: tuple[Requirement, ...] = (), drive: dict | None = None,
               params: DeltaParams | None = None) -> CycleRun:
     """Simulate `cycles` complete pick cycles and check them (module docstring); a failed integration counts
     as infeasible."""
     sc = get_scenario(scenario, **(drive or {}))
-    duration = cycle.lead_in.duration + cycles * cycle.cycle_time
+    duration = horizon(cycle, cycles)
     settings = sc.settings.replace(formulation="ode", trajectory=cycle)
     try:
         r = simulate(controller, gains, sc, duration=duration, settings=settings, params=params)
@@ -232,34 +237,34 @@ def main(argv: list[str] | None = None) -> int:
     print("scan, then bisection (cycle times tried):")
     print(format_table(scan_table(runs)))
     if a.tune:
-        best, gains = tune_rounds(a, base, gains, best, reqs, drive, search)
+        best, gains = tune_rounds(a, base, gains, best, reqs, drive, search, hi)
     if best is None:
-        print(f"no cycle time from {hi:.4f} s down to {bound:.4f} s meets the requirements", file=sys.stderr)
-        return 1
-    print(f"shortest cycle: {best:.4f} s ({60 / best:.1f} cycles/min), payload {m_load:g} kg")
+        print(f"shortest cycle: none from {hi:.4f} s down to {bound:.4f} s meets the requirements")
+    else:
+        print(f"shortest cycle: {best:.4f} s ({60 / best:.1f} cycles/min), payload {m_load:g} kg")
     print(f"jerk-limited reference's own shortest period at {tau_max:g} N m (inverse dynamics): {ref_bound:.4f} s "
           f"({60 / ref_bound:.1f} cycles/min)")
     print(f"TOPP-RA time-optimal traversal of the same path, dwells included: {bound:.4f} s "
           f"({60 / bound:.1f} cycles/min)")
-    print(f"ratios: controller / reference {best / ref_bound:.3f}, reference / TOPP-RA {ref_bound / bound:.3f}")
+    x = math.nan if best is None else best
+    print(f"ratios: controller / reference {x / ref_bound:.3f}, reference / TOPP-RA {ref_bound / bound:.3f}")
     print(f"this run {time.perf_counter() - t0:.1f} s")
-    print(f"shortest_cycle_s: {best:.6g}")
+    print(f"shortest_cycle_s: {x:.6g}")
     print(f"toppra_bound_s: {bound:.6g}")
-    print(f"cycle_to_bound: {best / bound:.6g}")
+    print(f"cycle_to_bound: {x / bound:.6g}")
     return 0
 
 
-def tune_rounds(a, base: PickCycle, gains, best: float | None, reqs, drive, search):
+def tune_rounds(a, base: PickCycle, gains, best: float | None, reqs, drive, search, hi: float):
     """--tune: at most --rounds rounds of (tune at (1 - step) x the shortest cycle, search again), kept while the
     shortest cycle shrinks; the final gains are written to --out."""
-    if best is None:
-        raise RunError("--tune: no feasible cycle time with the starting gains to tune from")
     tuned_file = None
     for k in range(a.rounds):
-        target = best * (1 - a.step)
+        target = best * (1 - a.step) if best is not None else hi  # none feasible yet: start at the scan's top
         req = (Requirement("settle", base.dwell), *reqs)
         problem = Problem(controller=a.controller, scenarios=(a.scenario,), trajectory=base.replace(cycle_time=target),
-                          duration=base.lead_in.duration + a.cycles * target, requirements=req, drive=drive)
+                          duration=horizon(base.replace(cycle_time=target), a.cycles), requirements=req,
+                          drive=drive)
         res = tune(problem, n_trials=a.tune, seed=a.seed + k)
         if not res.feasible:
             print(f"round {k + 1}: no tuned gains meet the requirements at {target:.4f} s; stopping", file=sys.stderr)
@@ -267,7 +272,7 @@ def tune_rounds(a, base: PickCycle, gains, best: float | None, reqs, drive, sear
         new_best, runs = search(res.gains)
         print(f"round {k + 1}: tuned at {target:.4f} s ({a.tune} trials); shortest cycle with them "
               f"{'none' if new_best is None else f'{new_best:.4f} s'}")
-        if new_best is None or new_best >= best:
+        if new_best is None or (best is not None and new_best >= best):
             break
         best, gains, tuned_file = new_best, res.gains, res
     if tuned_file is not None and a.out:

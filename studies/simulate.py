@@ -133,6 +133,9 @@ def main(argv: list[str] | None = None) -> int:
                          "plant with fixed RK4 steps)")
     ap.add_argument("--csv", help="write the time series here")
     ap.add_argument("--plot", help="write a PNG figure here")
+    ap.add_argument("--path-plot", metavar="FILE.png",
+                    help="write the platform path in x-z here, tracked against the reference (with --gains: the "
+                         "default gains' too)")
     add_requirement_options(ap.add_argument_group(REQUIREMENTS_GROUP))
     ap.add_argument("--max-torque", type=float, default=None, metavar="NM",
                     help="peak |tau_cmd| limit of the verdict in N m, replaces the peak requirement (default: the "
@@ -140,6 +143,7 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     check_output_file(a.csv, "--csv")
     check_output_file(a.plot, "--plot")
+    check_output_file(a.path_plot, "--path-plot")
     gf = None
     if a.gains:
         gf = load_gains(a.gains, controller=a.controller)  # an explicit --controller must match the file
@@ -170,6 +174,16 @@ def main(argv: list[str] | None = None) -> int:
 
         plot_run(res, a.plot)
         print(f"plot: {a.plot}")
+    if a.path_plot:
+        from .plots import plot_path_xz
+
+        runs = [(Path(a.gains).stem if a.gains else f"{a.controller} default gains", res)]
+        if a.gains:  # the default gains on the same conditions, for comparison
+            runs.append((f"{a.controller} default gains", simulate(
+                a.controller, a.scenario, None, rp.params, a.trajectory, a.start, a.disturbance, a.seed,
+                a.disturbance_scale, a.duration, a.dt, rp.formulation, drive_overrides(a))))
+        plot_path_xz(runs, a.path_plot, title=f"{a.controller}, scenario {a.scenario}, {a.trajectory}")
+        print(f"path plot: {a.path_plot}")
     if obj is not None:
         print(verdict_text(obj, gf.gains if gf is not None else obj.default_gains, res))
     return 0

@@ -215,7 +215,7 @@ def report(res: SearchResult) -> None:
         named = named_constraints(t)
         seen = [r for r in (res.verdict or []) if r["verdict"] == "violated"]
         if seen:
-            what = "; ".join(f"{r['metric']} of joint {r['joint']} in scenario {r['scenario']}: "
+            what = "; ".join(f"{r['metric']}{_of_joint(r)} in scenario {r['scenario']}: "
                              f"{r[f'trial {t.number}']:.4g} > {r['bound']:.4g} {r['unit']}" for r in seen[:4])
         else:
             what = violations_text(named) + " (the tuner's own check, with its margin)"
@@ -223,7 +223,7 @@ def report(res: SearchResult) -> None:
         print(f"its gains: {res.export_path} (not exported as tuned gains)")
         return
     if res.replay_disagrees:
-        bad = [f"{r['metric']} of joint {r['joint']} in scenario {r['scenario']}" for r in res.verdict
+        bad = [f"{r['metric']}{_of_joint(r)} in scenario {r['scenario']}" for r in res.verdict
                if r["verdict"] == "violated"]
         print(f"the tuner's best (trial {res.best.number}) violates in the 1 ms replay: {'; '.join(bad)}; "
               f"its gains: {res.export_path} (not exported as tuned gains)")
@@ -234,6 +234,10 @@ def report(res: SearchResult) -> None:
     url = res.config.storage
     print("open the study in Optuna's own clients: " + "; ".join(client_commands(url, study.study_name))
           + (" " + PASSWORD_HINT if has_password(url) else ""))
+
+
+def _of_joint(row: dict) -> str:
+    return "" if row["joint"] == "all" else f" of joint {row['joint']}"
 
 
 def main(argv: list[str] | None = None) -> int:
