@@ -131,18 +131,18 @@ def _quiet_toppra() -> Iterator[None]:
         log.setLevel(level)
 
 
-def _path_torque(inv_dyn: InverseDynamics, tau_max: float, coulomb: float, viscous: float, x_cap: np.ndarray,
-                 sd_tan: np.ndarray) -> object:
+def _path_torque(inv_dyn: InverseDynamics, tau_max: float, coulomb: float, viscous: float = 0.0,
+                 x_cap: np.ndarray | None = None, sd_tan: np.ndarray | None = None) -> object:
     """The joint torque limit as a `toppra.constraint.JointTorqueConstraint` (interpolation discretization),
-    evaluated at all grid points at once, with the viscous term relaxed into TOPP-RA's form.
+    evaluated at all grid points at once; with viscous friction, relaxed into TOPP-RA's form.
 
     Rigid body and Coulomb friction are a s'' + b s'^2 + c (TOPP-RA's own form); the viscous term
     k sqrt(x), k = viscous q_s, x = s'^2, is not. It is replaced by linear bounds in x: below by the secant
     k x / sqrt(x_cap) (k >= 0; valid for x <= x_cap), above by the tangent k (sd_tan / 2 + x / (2 sd_tan))
     (k >= 0; valid for all x), the other way round for k < 0. The upper limit tau <= tau_max takes the lower
-    bound, the lower limit tau >= -tau_max the upper one: every x the true constraint admits (with
-    x <= x_cap) stays admitted, so the minimal time is a lower bound; both are exact at x = x_cap = sd_tan^2.
-    x_cap, sd_tan: (N+1,), x_cap may be inf (secant 0), sd_tan > 0.
+    bound, the lower limit tau >= -tau_max the upper one, and x <= x_cap is a row of its own: every (s'', x)
+    the true constraint admits with x <= x_cap stays admitted, and both bounds are exact at x = x_cap = sd_tan^2.
+    x_cap, sd_tan: (N+1,), x_cap > 0 and may be inf (secant 0), sd_tan > 0.
     """
     import toppra as ta
     from toppra.constraint.linear_constraint import canlinear_colloc_to_interpolate
@@ -156,47 +156,128 @@ def _path_torque(inv_dyn: InverseDynamics, tau_max: float, coulomb: float, visco
             a = self.inv_dyn(q, zero, qs) - c
             b = self.inv_dyn(q, qs, qss) - c
             c = c + self.fs_coef * np.sign(qs)
-            k = viscous * qs
-            secant = k / np.sqrt(x_cap)[:, None]  # slope in x, no offset
-            t_slope, t_off = k / (2.0 * sd_tan[:, None]), k * sd_tan[:, None] / 2.0
-            up = k >= 0  # the lower bound of k sqrt(x): secant for k >= 0, tangent for k < 0
-            b_up, c_up = b + np.where(up, secant, t_slope), c + np.where(up, 0.0, t_off)
-            b_lo, c_lo = b + np.where(up, t_slope, secant), c + np.where(up, t_off, 0.0)
-            # seven rows: tau_up <= tau_max, -tau_lo <= tau_max, and x <= x_cap (the tangent admits too much far
-            # above the cap; a row, not toppra's xbound, which its seidel solver handles badly here)
-            finite = np.isfinite(x_cap)
-            cap_b, cap_c = finite.astype(float), np.where(finite, -x_cap, -1.0)
-            n = len(a)
-            A = np.column_stack([a, a, np.zeros(n), np.zeros(n)])
-            B = np.column_stack([b_up, b_lo, cap_b, np.ones(n)])
-            C = np.column_stack([c_up, c_lo, cap_c, np.zeros(n)])
-            F = np.diag([1.0, 1.0, 1.0, -1.0, -1.0, -1.0, 1.0, -1.0])
-            g = np.array([tau_max] * 6 + [0.0, 0.0])
-            return canlinear_colloc_to_interpolate(A, B, C, F, g, None, None, gridpoints, identical=True)
+            # rows A u + B x + C <= 0 (F = I, g = 0): tau_up <= tau_max, -tau_lo <= tau_max (, x <= x_cap)
+            if viscous == 0.0:
+                A, B, C = np.hstack([a, -a]), np.hstack([b, -b]), np.hstack([c - tau_max, -c - tau_max])
+            else:
+                k = viscous * qs
+                secant = k / np.sqrt(x_cap)[:, None]  # slope in x, no offset
+                t_slope, t_off = k / (2.0 * sd_tan[:, None]), k * sd_tan[:, None] / 2.0
+                up = k >= 0  # the lower bound of k sqrt(x): the secant for k >= 0, the tangent for k < 0
+                b_up, c_up = b + np.where(up, secant, t_slope), c + np.where(up, 0.0, t_off)
+                b_lo, c_lo = b + np.where(up, t_slope, secant), c + np.where(up, t_off, 0.0)
+                finite = np.isfinite(x_cap)
+                A = np.column_stack([a, -a, np.zeros(len(a))])
+                B = np.column_stack([b_up, -b_lo, finite.astype(float)])
+                C = np.column_stack([c_up - tau_max, -c_lo - tau_max, np.where(finite, -x_cap, -1.0)])
+            m = A.shape[1]
+            return canlinear_colloc_to_interpolate(A, B, C, np.eye(m), np.zeros(m), None, None, gridpoints,
+                                                   identical=True)
 
     return PathTorque(inv_dyn, np.tile([-tau_max, tau_max], (3, 1)), np.full(3, coulomb),
                       discretization_scheme=ta.constraint.DiscretizationType.Interpolation)
+
+
+class _VertexLP:
+    """TOPP-RA's stage-wise linear program in (u, x) = (s'', s'^2), solved by enumerating the vertices.
+
+    Stands in for toppra's seidel solver on the viscous relaxation: as the relaxation tightens, its rows come
+    to nearly coincide with the bounds the algorithm puts on x (the solution rides on the previous one, the
+    cap), and the seidel solver (absolute tolerances, warm-started) was seen to report such stages infeasible
+    where scipy's linprog solves them. Here every pair of rows is intersected and the best point feasible to
+    a relative tolerance is taken: a few dozen rows, so a few hundred points.
+
+    Parameters
+    ----------
+    constraint : toppra constraint
+        The constraint (`_path_torque`); its rows are evaluated once, on `grid`.
+    path : toppra path
+        The joint path.
+    grid : numpy.ndarray
+        (N+1,) the path discretization.
+    """
+
+    BOX = 1e8  # |u|, |x| <= BOX, as toppra's seidel solver (keeps the programs bounded)
+    RTOL = 1e-9
+
+    def __init__(self, constraint: object, path: object, grid: np.ndarray) -> None:
+        a, b, c, F, g, _, _ = constraint.compute_constraint_params(path, grid)
+        self._rows = (a @ F.T, b @ F.T, c @ F.T - g)  # (N+1, m) each: A u + B x + C <= 0
+        self._deltas = np.diff(grid)
+
+    def get_no_vars(self) -> int:
+        return 2
+
+    def get_no_stages(self) -> int:
+        return len(self._deltas)
+
+    def get_deltas(self) -> np.ndarray:
+        return self._deltas
+
+    def setup_solver(self) -> None:
+        pass
+
+    def close_solver(self) -> None:
+        pass
+
+    def solve_stagewise_optim(self, i: int, H: object, g: np.ndarray, x_min: float, x_max: float,
+                              x_next_min: float, x_next_max: float) -> np.ndarray:
+        """argmin g . (u, x) at stage i subject to its rows, x_min <= x <= x_max and
+        x_next_min <= x + 2 delta_i u <= x_next_max (a NaN bound: none); (NaN, NaN) if infeasible."""
+        A, B, C = (r[i] for r in self._rows)
+        extra = [(1.0, 0.0, -self.BOX), (-1.0, 0.0, -self.BOX), (0.0, 1.0, -self.BOX), (0.0, -1.0, -self.BOX)]
+        if not math.isnan(x_min):
+            extra.append((0.0, -1.0, x_min))
+        if not math.isnan(x_max):
+            extra.append((0.0, 1.0, -x_max))
+        if i < len(self._deltas):
+            d2 = 2.0 * self._deltas[i]
+            if not math.isnan(x_next_min):
+                extra.append((-d2, -1.0, x_next_min))
+            if not math.isnan(x_next_max):
+                extra.append((d2, 1.0, -x_next_max))
+        e = np.array(extra)
+        A, B, C = np.concatenate([A, e[:, 0]]), np.concatenate([B, e[:, 1]]), np.concatenate([C, e[:, 2]])
+        n = np.hypot(A, B)
+        keep = n > 0
+        if np.any(C[~keep] > 0):  # a row 0 <= -C that fails
+            return np.array([np.nan, np.nan])
+        A, B, C = A[keep] / n[keep], B[keep] / n[keep], C[keep] / n[keep]
+        j, k = np.triu_indices(len(A), 1)
+        det = A[j] * B[k] - A[k] * B[j]
+        ok = np.abs(det) > 1e-14
+        j, k, det = j[ok], k[ok], det[ok]
+        u = (B[j] * C[k] - B[k] * C[j]) / det
+        x = (A[k] * C[j] - A[j] * C[k]) / det
+        slack = A[:, None] * u + B[:, None] * x + C[:, None]
+        feasible = np.all(slack <= self.RTOL * (1.0 + np.abs(u) + np.abs(x)), axis=0)
+        if not feasible.any():
+            return np.array([np.nan, np.nan])
+        obj = np.where(feasible, g[0] * u + g[1] * x, np.inf)
+        best = int(np.argmin(obj))
+        return np.array([u[best], x[best]])
 
 
 def _move_time(robot: DeltaRobot, start: np.ndarray, delta: np.ndarray, tau_max: float, m_load: float,
                viscous: float, coulomb: float, gridpoints: int) -> float:
     """The TOPP-RA minimal time (s) of one straight move, rest to rest; RuntimeError if infeasible.
 
-    With viscous friction, the relaxation of `_path_torque` is tightened to the true constraint: the secant's
-    cap is the previous solution's x (an upper bound of the optimum's, since each relaxation admits more),
-    the tangent is at its speed; every solve is a lower bound, and at the fixed point both are exact.
+    With viscous friction, the relaxation of `_path_torque` is tightened over a few solves: the secant's cap
+    is the previous solution's x (an upper bound of the optimum's: each relaxation admits more than the true
+    limit), the tangent is at its speed. Each solve gives a lower bound; at the fixed point both are exact.
     """
     import toppra as ta
 
     ss = np.linspace(0.0, 1.0, PATH_POINTS)
     path = ta.SplineInterpolator(ss, _inverse(robot, start + np.outer(ss, delta)))
-    rigid = inverse_dynamics(robot, m_load)  # friction is added in the constraint, in TOPP-RA's form
+    rigid = inverse_dynamics(robot, m_load)  # friction is added in the constraint
     grid = np.linspace(0.0, 1.0, gridpoints + 1)
 
-    def solve(visc: float, x_cap: np.ndarray, sd_tan: np.ndarray) -> np.ndarray | None:
+    def solve(cons: object, stage_lp: bool) -> np.ndarray | None:
         """The path speed at the grid points (N+1,), None if TOPP-RA finds no parametrization."""
-        cons = _path_torque(rigid, tau_max, coulomb, visc, x_cap, sd_tan)
         algo = ta.algorithm.TOPPRA([cons], path, gridpoints=grid, solver_wrapper="seidel")
+        if stage_lp:
+            algo.solver_wrapper = _VertexLP(cons, path, grid)
         _, sd, _ = algo.compute_parameterization(0.0, 0.0)
         return sd if sd is not None and np.all(np.isfinite(sd)) else None
 
@@ -206,16 +287,16 @@ def _move_time(robot: DeltaRobot, start: np.ndarray, delta: np.ndarray, tau_max:
     where = f"the move from {np.round(start, 4).tolist()} m by {np.round(delta, 4).tolist()} m"
     fail = f"toppra_bound: {where} has no motion within |tau| <= {tau_max:g} N m (TOPP-RA found no parametrization)"
     # without the viscous term first: infeasible then, infeasible with it (it vanishes at vanishing speed)
-    x_cap = np.full(len(grid), np.inf)
-    sd = solve(0.0, x_cap, np.ones(len(grid)))
+    sd = solve(_path_torque(rigid, tau_max, coulomb), stage_lp=False)
     if sd is None:
         raise RuntimeError(fail)
     T = duration(sd)
     if viscous == 0.0:
         return T
+    x_cap = np.full(len(grid), np.inf)
     for _ in range(VISCOUS_ITERATIONS):
         floor = SPEED_FLOOR * float(sd.max())  # keeps the tangent's slope and the secant's finite at rest
-        sd = solve(viscous, x_cap, np.maximum(sd, floor))
+        sd = solve(_path_torque(rigid, tau_max, coulomb, viscous, x_cap, np.maximum(sd, floor)), stage_lp=True)
         if sd is None:  # a relaxation of the true constraint admits no motion: neither does the true one
             raise RuntimeError(fail)
         x_cap = np.minimum(x_cap, np.maximum(sd, floor) ** 2)
@@ -256,7 +337,8 @@ def toppra_bound(cycle: PickCycle, params: DeltaParams | None = None, tau_max: f
     coulomb : float, optional
         Joint Coulomb friction, N m.
     gridpoints : int, optional
-        TOPP-RA stages per move.
+        TOPP-RA stages per move. The discretization errs on the long side, by first order in the stage: at
+        200, by about 0.1 % without viscous friction and up to about 1 % with strong viscous friction.
 
     Returns
     -------

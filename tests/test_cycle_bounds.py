@@ -27,7 +27,7 @@ def bounds(cycle):
             for m in (0.0, 1.0)}
 
 
-def profile_peak(robot, cycle, m_load=0.0, rate=5000.0, h=1e-5):
+def profile_peak(robot, cycle, m_load=0.0, rate=20000.0, h=1e-5):
     """N m: the peak |tau| over the joints along one cycle's moves, from `PickCycle.sample`: q by the inverse
     kinematics, q' = J^-1 p', q'' by central differences of q' in time."""
     lead = cycle.lead_in.duration
@@ -35,7 +35,7 @@ def profile_peak(robot, cycle, m_load=0.0, rate=5000.0, h=1e-5):
 
     def q_qd(t):
         p, dp = cycle.sample(t, 0), cycle.sample(t, 1)
-        q = np.array([robot.inverse_kinematics(x) for x in p])
+        q = np.asarray(robot.ik(p.T)[0]).T
         J = np.asarray(robot.reduced_phys(q.T, np.zeros_like(q).T, p.T, robot.phys_vector())[3])
         J = J.reshape(3, len(t), 3).transpose(1, 0, 2)
         return q, np.linalg.solve(J, dp[:, :, None])[:, :, 0]
@@ -90,9 +90,11 @@ def test_profile_bound_is_the_edge_of_the_torque_limit(robot, bounds, cycle):
     T = bounds[0.0][1]
     assert profile_peak(robot, cycle.replace(cycle_time=1.001 * T)) <= TAU_MAX
     assert profile_peak(robot, cycle.replace(cycle_time=0.98 * T)) > TAU_MAX
+    # sharper: at the bound itself (the feasible end of a 1e-4 s bracket, ~0.012 N m) the peak is the limit
+    assert TAU_MAX - 0.03 <= profile_peak(robot, cycle.replace(cycle_time=T)) <= TAU_MAX + 0.003
 
 
-@pytest.mark.parametrize("kw", [{}, {"viscous": 0.5, "coulomb": 1.0, "m_load": 1.0}])
+@pytest.mark.parametrize("kw", [{}, {"viscous": 2.0, "coulomb": 1.0, "m_load": 1.0}])
 def test_toppra_matches_an_independent_phase_plane_integration(robot, kw):
     # no up and down strokes: the cycle is the across and back moves and the two dwells
     flat = PickCycle(up=0.0, down=0.0)
