@@ -51,7 +51,8 @@ def test_the_reference_of_a_hand_written_csv_passes_through_every_row():
 def test_the_spline_is_scipys_clamped_quintic_and_its_acceleration_is_continuous():
     path = TablePath.from_csv(HAND)
     a = path.array
-    ref = si.make_interp_spline(a[:, 0], a[:, 1:], k=5, bc_type=([(1, np.zeros(3)), (2, np.zeros(3))], [(1, np.zeros(3)), (2, np.zeros(3))]))
+    rest = [(1, np.zeros(3)), (2, np.zeros(3))]  # velocity and acceleration zero at both ends
+    ref = si.make_interp_spline(a[:, 0], a[:, 1:], k=5, bc_type=(rest, rest))
     ts = np.linspace(0, path.end_time, 3001)
     t = ca.SX.sym("t")
     p = path.path(t)
