@@ -235,7 +235,8 @@ class SimResult(CostResult):
 
     def motion(self) -> CycleMetrics:
         """The motion metrics per cycle (settle, overshoot, cart_peak; `motion_metrics`) on the run's grid."""
-        return motion_metrics(self.t, self.p, self.p_ref, self.meta.get("trajectory"))
+        return motion_metrics(self.t, self.p, self.p_ref, self.meta.get("trajectory"),
+                              offset=self.meta.get("soft_start") or 0.0)
 
     def saturation_fraction(self) -> np.ndarray:
         """The fraction of the grid where |tau_cmd| exceeds the drive's tau_max.
@@ -338,7 +339,8 @@ class CycleMetrics:
                              "overshoot [mm]": 1e3 * pad(self.overshoot), "cart_peak [mm]": 1e3 * self.cart_peak})
 
 
-def motion_metrics(t: np.ndarray, p: np.ndarray, p_ref: np.ndarray, path, band: float = PLACE_BAND) -> CycleMetrics:
+def motion_metrics(t: np.ndarray, p: np.ndarray, p_ref: np.ndarray, path, band: float = PLACE_BAND,
+                   offset: float = 0.0) -> CycleMetrics:
     """The motion metrics of a run on the grid t (N,) from the platform position p and its reference (N, 3), m.
 
     Parameters
@@ -349,6 +351,8 @@ def motion_metrics(t: np.ndarray, p: np.ndarray, p_ref: np.ndarray, path, band: 
         The run's trajectory; anything but a PickCycle has no place point (cart_peak over the run only).
     band : float, optional
         m, the settling band.
+    offset : float, optional
+        s by which the path runs late (a soft start's approach).
 
     Returns
     -------
@@ -358,8 +362,8 @@ def motion_metrics(t: np.ndarray, p: np.ndarray, p_ref: np.ndarray, path, band: 
     if not isinstance(path, PickCycle):
         return CycleMetrics(np.zeros(0), np.zeros(0), np.zeros(0), np.array([float(np.max(cart))]))
     eps = 1e-9
-    arrivals = path.place_arrivals(float(t[-1]) + eps)
-    lead = path.lead_in.duration
+    arrivals = [offset + a for a in path.place_arrivals(float(t[-1]) - offset + eps)]
+    lead = offset + path.lead_in.duration
     down = np.asarray(path.moves()[2].delta)
     direction = down / max(float(np.linalg.norm(down)), 1e-300)  # past the place point: further along the move
     place, settle, over, peak = [], [], [], []

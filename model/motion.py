@@ -136,7 +136,7 @@ class TablePath:
 
     def __post_init__(self) -> None:
         arr = check_rows(self.rows, self.source or "trajectory")
-        object.__setattr__(self, "rows", tuple(tuple(float(v) for v in r) for r in arr))
+        object.__setattr__(self, "rows", tuple(tuple(float(v) + 0.0 for v in r) for r in arr))  # -0.0 as 0.0
 
     # -------------------------------------------------------------- reading
     @classmethod
@@ -207,7 +207,7 @@ class TablePath:
 
     def config(self) -> dict[str, Any]:
         """How a study and a YAML record the path: the rows themselves, so that it replays without the file."""
-        return {"kind": "table", "name": self.name, "source": self.source, "sha256": self.digest,
+        return {"kind": "table", "name": self.name, "sha256": self.digest,
                 "columns": list(TABLE_COLUMNS), "rows": [list(r) for r in self.rows]}
 
 
@@ -225,9 +225,13 @@ def read_table(text: str, source: str) -> np.ndarray:
                         f"{', '.join(repr(h) for h in header) or 'nothing'}; expected t,x,y,z in s and m)")
     idx = [names.index(c) for c in TABLE_COLUMNS]
     rows = []
+    blank = None
     for line, rec in enumerate(reader, start=2):
         if not rec or all(not c.strip() for c in rec):
+            blank = blank or line  # trailing blank lines are fine; one between rows would shift their numbers
             continue
+        if blank is not None:
+            raise PathError(f"trajectory: {source}: row {blank}: an empty row between rows")
         vals = []
         for c, i in zip(TABLE_COLUMNS, idx):
             cell = rec[i].strip() if i < len(rec) else ""
@@ -373,6 +377,9 @@ class PickCycle:
         object.__setattr__(self, "z", float(self.z))
         if self.across <= 0:
             raise PathError(f"across: expected a stroke > 0 m, got {self.across!r}")
+        if self.up != self.down:  # the cycle goes up by `up` and down by `down` at each end: it must close
+            raise PathError(f"down: expected the same stroke as up ({1e3 * self.up:g} mm) so that the cycle "
+                            f"closes, got {1e3 * self.down:g} mm")
         if self.cycle_time <= 2 * self.dwell:
             raise PathError(f"cycle_time: {self.cycle_time:g} s leaves no time for the moves after two dwells of "
                             f"{self.dwell:g} s")
@@ -471,7 +478,7 @@ class PickCycle:
         return out
 
     def config(self) -> dict[str, Any]:
-        return {"kind": "pick", "cycle_time": self.cycle_time, "up": self.up, "across": self.across,
+        return {"kind": "pick", "name": self.name, "cycle_time": self.cycle_time, "up": self.up, "across": self.across,
                 "down": self.down, "dwell": self.dwell, "z": self.z}
 
 
@@ -492,7 +499,7 @@ def path_from_config(cfg: Any, source: str = "trajectory") -> TablePath | PickCy
         if cfg.get("sha256") not in (None, path.digest):
             raise PathError(f"{source}: the rows do not match their recorded sha256 (the file was edited)")
         return path
-    kw = {k: v for k, v in cfg.items() if k != "kind"}
+    kw = {k: v for k, v in cfg.items() if k not in ("kind", "name")}
     fields = {"cycle_time", "up", "across", "down", "dwell", "z"}
     extra = sorted(set(kw) - fields)
     if extra:

@@ -220,7 +220,7 @@ def main(argv: list[str] | None = None) -> int:
     add_run_options(ap)
     a = ap.parse_args(argv)
     reqs = parse_requirements(a.require, a.requirements)
-    replay_path(a, *recorded_path(a.gains))
+    replay_path(a, *(recorded_path(a.gains) if a.trajectory is None or a.start is None else (None, "")))
     run_options = {"trajectory": a.trajectory, "start": a.start, "disturbance": a.disturbance, "seed": a.seed,
                    "disturbance_scale": a.disturbance_scale, "drive": drive_overrides(a)}
     controllers = list(dict.fromkeys(a.controllers))

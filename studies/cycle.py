@@ -261,9 +261,9 @@ def tune_rounds(a, base: PickCycle, gains, best: float | None, reqs, drive, sear
     tuned_file = None
     for k in range(a.rounds):
         target = best * (1 - a.step) if best is not None else hi  # none feasible yet: start at the scan's top
-        req = (Requirement("settle", base.dwell), *reqs)
+        req = (Requirement("conv", None), Requirement("rms", None), Requirement("settle", base.dwell), *reqs)
         problem = Problem(controller=a.controller, scenarios=(a.scenario,), trajectory=base.replace(cycle_time=target),
-                          duration=horizon(base.replace(cycle_time=target), a.cycles), requirements=req,
+                          duration=max(horizon(base.replace(cycle_time=target), a.cycles), 1.001), requirements=req,
                           drive=drive)
         res = tune(problem, n_trials=a.tune, seed=a.seed + k)
         if not res.feasible:

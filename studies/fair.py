@@ -27,7 +27,7 @@ import pandas as pd
 
 from controllers import CONTROLLERS
 from model.errors import InputError
-from tuning.cli import ArgumentParser, drive_overrides, parse_scenario, run_cli
+from tuning.cli import ArgumentParser, drive_overrides, parse_scenario, read_trajectory, run_cli
 from tuning.paths import check_output_dir
 from tuning.problem import Problem, add_problem_options, problem_from_args
 from tuning.requirements import parse_requirement
@@ -66,7 +66,7 @@ def build_parser(problem_cls: type[Problem] = Problem) -> ArgumentParser:
 def main(argv: list[str] | None = None, problem_cls: type[Problem] = Problem) -> int:
     ap = build_parser(problem_cls)
     a = ap.parse_args(argv)
-    run = {"trajectory": a.trajectory, "start": a.start, "disturbance": a.disturbance,
+    run = {"trajectory": read_trajectory(a), "start": a.start, "disturbance": a.disturbance,
            "disturbance_scale": a.disturbance_scale}
     drive = drive_overrides(a)
     if a.trials < 1:

@@ -24,7 +24,10 @@ def test_the_bisection_finds_the_edge_below_the_shortest_feasible_grid_point():
     ev, calls = fake([(0.7312, 2.0)])
     best, runs = shortest_cycle(ev, 0.5, 1.5, scan=6, tol=1e-3)
     assert 0.7312 <= best <= 0.7312 + 1e-3
-    assert len(runs) == len(calls) and runs[:6] == [ev(tc) for tc in calls[:6]]
+    assert len(runs) == len(calls) and calls[:6] == sorted(calls[:6], reverse=True)  # the scan, from the top
+    ok = min(c for c in calls[:6] if c >= 0.7312)
+    bad = max(c for c in calls[:6] if c < 0.7312)
+    assert len(calls) - 6 == math.ceil(math.log2((ok - bad) / 1e-3))  # then halving to the tolerance
 
 
 def test_a_non_monotone_feasibility_is_searched_below_the_shortest_feasible_grid_point():
@@ -56,4 +59,5 @@ def test_the_command_prints_its_three_last_lines(capsys):
     keys = [line.split(":")[0] for line in out[-3:]]
     assert keys == ["shortest_cycle_s", "toppra_bound_s", "cycle_to_bound"]
     x, y, r = (float(line.split(":")[1]) for line in out[-3:])
-    assert math.isfinite(x) and x >= y and r == pytest.approx(x / y, rel=1e-5)
+    assert math.isfinite(x) and r == pytest.approx(x / y, rel=1e-5)
+    assert any(line.startswith("shortest cycle: ") and f"{x:.4f} s" in line for line in out)

@@ -78,10 +78,15 @@ def test_the_pick_cycle_is_rest_to_rest_with_the_stated_strokes_and_period():
         w = (ts >= ta) & (ts <= ta + c.dwell)
         assert np.allclose(P[w], c.place_point, atol=1e-12) and np.allclose(V[w], 0, atol=1e-12)
     assert np.ptp(P[:, 0]) == pytest.approx(0.305) and np.ptp(P[ts > c.lead_in.duration, 2]) == pytest.approx(0.025)
-    # the profile's own peak acceleration, against the trapezoid's closed form 1 / (d (1/2 - d) ... ) by quadrature
+    # the profile: its acceleration by central differences of its position, against the trapezoid's closed form:
+    # v peaks at A (1/2 - d) and rises point-symmetrically, so s(1) = A (1/2 - d) / 2 = 1, A = 16/3 for d = 1/8
     u = np.linspace(0, 1, 200001)
-    assert np.max(np.abs(profile_np(u, 2))) == pytest.approx(PEAK_ACCEL)
+    h = u[1] - u[0]
+    s = profile_np(u, 0)
+    assert np.max(np.abs(np.diff(s, 2) / h**2)) == pytest.approx(16 / 3, rel=1e-4) == PEAK_ACCEL
     assert np.trapezoid(profile_np(u, 1), u) == pytest.approx(1.0, abs=1e-9)
+    with pytest.raises(ValueError, match="closes"):
+        PickCycle(up=0.025, down=0.010)
 
 
 def test_motion_metrics_of_a_known_response():
@@ -125,6 +130,8 @@ def test_a_study_records_the_path_itself_and_names_it_by_its_content(tmp_path):
     assert cfg["kind"] == "table" and cfg["rows"][2] == [0.9, 0.1, 0.05, -0.68]
     assert p.study_name().endswith(f"-csv-{cfg['sha256'][:8]}-T3")
     assert resolve_trajectory(cfg) == p.trajectory
+    shutil.copy(path, tmp_path / "renamed.csv")  # the same rows under another name: the same study
+    assert Problem(scenarios=(2,), trajectory=str(tmp_path / "renamed.csv"), duration=3.0).config() == p.config()
     path.write_text(HAND.read_text().replace("0.12,-0.03", "0.12,-0.02"))
     assert Problem(scenarios=(2,), trajectory=str(path), duration=3.0).study_name() != p.study_name()
 
@@ -134,6 +141,7 @@ BAD = {  # case -> (file text, what the line must name)
     "NaN": ("t,x,y,z\n0,0,0,-0.7\n1,nan,0,-0.7\n", "row 3"),
     "not a number": ("t,x,y,z\n0,0,0,-0.7\n1,abc,0,-0.7\n", "row 3"),
     "t not increasing": ("t,x,y,z\n0,0,0,-0.7\n1,0.1,0,-0.7\n1,0.05,0,-0.7\n", "row 4"),
+    "an empty row between rows": ("t,x,y,z\n0,0,0,-0.7\n\n1,0.1,0,-0.7\n\n", "row 3"),
     "t not from 0": ("t,x,y,z\n0.5,0,0,-0.7\n1,0.1,0,-0.7\n", "row 2"),
     "too few rows": ("t,x,y,z\n0,0,0,-0.7\n", "1 row(s)"),
     "unreachable row": ("t,x,y,z\n0,0,0,-0.2\n1,0,0,-0.7\n", "row 2 (t = 0.0000 s)"),

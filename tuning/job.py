@@ -261,13 +261,11 @@ def _open_or_create(cfg: SearchConfig, storage, name: str) -> tuple[optuna.Study
         pause = min(2 * pause, 0.2)
     if old is not None and old != cc:
         was, now = old.get("trajectory"), cc.get("trajectory")
-        if was != now and isinstance(now, dict) and now.get("kind") == "table":
-            src = now.get("source") or "the trajectory file"
-            before = (f"the path of {was.get('source') or 'a table'} (sha256 {str(was.get('sha256'))[:12]})"
-                      if isinstance(was, dict) and was.get("kind") == "table" else f"trajectory {was!r}")
-            raise InputError(f"study: {name!r} was created for {before}; {src} has changed since (sha256 "
-                             f"{str(now.get('sha256'))[:12]}); choose another study, or restore the file",
-                             names=("study",))
+        if was != now and all(isinstance(v, dict) and v.get("kind") == "table" for v in (was, now)):
+            src = getattr(cfg.problem.trajectory, "source", "") or "the trajectory file"
+            raise InputError(f"study: {name!r} was created for a path with sha256 {str(was.get('sha256'))[:12]}; "
+                             f"{src} has changed since (sha256 {str(now.get('sha256'))[:12]}); choose another "
+                             "study, or restore the file", names=("study",))
         diff = ", ".join(f"{k}: {_shown(old.get(k))} -> {_shown(v)}" for k, v in cc.items() if old.get(k) != v)
         raise InputError(f"study: {name!r} was created for another objective ({diff}); choose another study",
                          names=("study",))
