@@ -32,7 +32,9 @@ def drive_values(drive: Drive, plant: DeltaRobot) -> dict[str, object]:
     phys = plant.phys_vector(m_load=plant.params.m_load + drive.m_load, m1=drive.mismatch_m1,
                              m_b=drive.mismatch_m_b, I_ly=drive.mismatch_I_ly)
     return {"phys": phys, "tau_max": BIG if drive.tau_max is None else drive.tau_max,
-            "viscous": drive.viscous, "coulomb": drive.coulomb, "coulomb_eps": drive.coulomb_eps,
+            "viscous": plant.params.viscous if drive.viscous is None else drive.viscous,
+            "coulomb": plant.params.coulomb if drive.coulomb is None else drive.coulomb,
+            "coulomb_eps": drive.coulomb_eps,
             "v_max": BIG if drive.v_max is None else drive.v_max}
 
 

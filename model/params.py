@@ -15,6 +15,26 @@ import yaml
 from .errors import InputError
 
 ALPHA = (0.0, 2.0 * math.pi / 3.0, 4.0 * math.pi / 3.0)  # rad, arm directions (fixed)
+FRICTION = ("viscous", "coulomb")  # the per-joint friction fields of DeltaParams
+
+
+def _per_joint(v: Any, name: str) -> tuple[float, float, float]:
+    """A friction value as three non-negative floats (one number: all three joints)."""
+    vals = list(v) if isinstance(v, (list, tuple)) else [v] * 3
+    if len(vals) != 3:
+        raise ParamsError(f"{name}: expected one number or three (one per joint), got {v!r}")
+    out = []
+    for x in vals:
+        if isinstance(x, bool) or not isinstance(x, (int, float)):
+            raise ParamsError(f"{name}: expected a number >= 0 per joint, got {v!r}")
+        try:
+            x = float(x)
+        except OverflowError:
+            x = math.inf
+        if not (math.isfinite(x) and x >= 0):
+            raise ParamsError(f"{name}: expected a finite number >= 0 per joint, got {v!r}")
+        out.append(x + 0.0)
+    return tuple(out)
 
 
 class ParamsError(InputError):
@@ -50,6 +70,11 @@ class DeltaParams:
         Arm inertia about its hinge, kg m^2; None: a uniform rod about its end, m1 L1^2 / 3 (not in the paper).
     m_load : float, optional
         Payload on the platform, kg.
+    viscous, coulomb : float or tuple of 3 floats, optional
+        Joint friction of the plant, per joint or one value for all three: viscous N m s/rad and Coulomb N m
+        (smoothed as coulomb tanh(theta' / coulomb_eps), `Drive.coulomb_eps`). A drive that sets its own friction
+        (`Drive.viscous`, `Drive.coulomb`, the `--viscous` and `--coulomb` flags) replaces these. The control laws
+        model no friction.
 
     Raises
     ------
@@ -68,11 +93,15 @@ class DeltaParams:
     L2: float = 0.8  # m, forearm
     I_ly: float | None = None  # kg m^2, arm inertia about its axis; None: m1 L1^2 / 3
     m_load: float = 0.0  # kg, payload on the platform
+    viscous: float | tuple[float, float, float] = 0.0  # N m s/rad per joint (one number: all three)
+    coulomb: float | tuple[float, float, float] = 0.0  # N m per joint (one number: all three)
 
     def __post_init__(self) -> None:
+        for name in FRICTION:
+            object.__setattr__(self, name, _per_joint(getattr(self, name), name))
         for f in fields(self):
             v = getattr(self, f.name)
-            if f.name == "I_ly" and v is None:
+            if (f.name == "I_ly" and v is None) or f.name in FRICTION:
                 continue
             if isinstance(v, bool) or not isinstance(v, (int, float)):
                 raise ParamsError(f"{f.name}: expected a number, got {v!r}")
@@ -122,15 +151,21 @@ class DeltaParams:
         """N m, g L1 (m1/2 + m_b): amplitude of the arm gravity torque."""
         return self.g * self.L1 * (0.5 * self.m1 + self.m_b)
 
-    def to_dict(self) -> dict[str, float]:
+    def to_dict(self) -> dict[str, float | list[float]]:
         """The parameters as a plain mapping.
 
         Returns
         -------
-        dict of str to float
-            Field name -> value in SI units, I_ly resolved.
+        dict
+            Field name -> value in SI units, I_ly resolved; the friction as one number when the three joints
+            share it, else a list of three.
         """
-        return {f.name: float(getattr(self, f.name)) for f in fields(self)}
+        out: dict[str, float | list[float]] = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            out[f.name] = (float(v[0]) if len(set(v)) == 1 else [float(x) for x in v]) if f.name in FRICTION \
+                else float(v)
+        return out
 
     @classmethod
     def from_dict(cls, data: Any, source: str = "parameters") -> DeltaParams:

@@ -148,10 +148,10 @@ class Drive:
         Plant payload the controller's model does not know, kg.
     mismatch_m1, mismatch_m_b, mismatch_I_ly : float, optional
         Plant m1, m_b and I_ly over the nominal ones.
-    viscous : float, optional
-        Joint viscous friction, N m s/rad.
-    coulomb : float, optional
-        Joint Coulomb friction, N m, smoothed as coulomb tanh(theta' / coulomb_eps).
+    viscous : float or None, optional
+        Joint viscous friction, N m s/rad; None: the plant's (`DeltaParams.viscous`, zero for the paper's robot).
+    coulomb : float or None, optional
+        Joint Coulomb friction, N m, smoothed as coulomb tanh(theta' / coulomb_eps); None: the plant's.
     coulomb_eps : float, optional
         rad/s.
     v_max : float or None, optional
@@ -175,8 +175,8 @@ class Drive:
     mismatch_m1: float = 1.0  # plant m1 / nominal m1
     mismatch_m_b: float = 1.0  # plant m_b / nominal m_b
     mismatch_I_ly: float = 1.0  # plant I_ly / nominal I_ly
-    viscous: float = 0.0  # N m s/rad, joint viscous friction
-    coulomb: float = 0.0  # N m, joint Coulomb friction, smoothed as coulomb * tanh(theta' / coulomb_eps)
+    viscous: float | None = None  # N m s/rad, joint viscous friction; None: the plant's (DeltaParams.viscous)
+    coulomb: float | None = None  # N m, joint Coulomb friction, smoothed as coulomb * tanh(theta' / coulomb_eps)
     coulomb_eps: float = 0.01  # rad/s
     v_max: float | None = None  # rad/s, the drive fades out torque that pushes |theta'| past it (it cannot brake)
 
@@ -192,8 +192,10 @@ class Drive:
 
         for n in ("tau_max", "v_max"):
             pos(n)
-        for n in ("noise_sigma", "m_load", "viscous", "coulomb"):
+        for n in ("noise_sigma", "m_load"):
             pos(n, allow_none=False, allow_zero=True)
+        for n in ("viscous", "coulomb"):
+            pos(n, allow_zero=True)
         for n in ("velocity_filter_hz", "coulomb_eps", "mismatch_m1", "mismatch_m_b", "mismatch_I_ly"):
             pos(n, allow_none=False)
         if self.encoder_counts is not None and (not isinstance(self.encoder_counts, int) or self.encoder_counts < 2):

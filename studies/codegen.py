@@ -525,7 +525,7 @@ def header_doc(spec: LawSpec, reference_input: bool = False, gains_input: bool =
               "  joint reference by the model's inverse kinematics; t = 0 is the reference's start."]
     lines += ["", "MODEL (the law's nominal DeltaParams, " + ("from the YAML's model):" if spec.model_from_yaml
                                                            else "the paper's):")]
-    items = [f"{k} = {float(v)!r}" for k, v in P.to_dict().items()]
+    items = [f"{k} = {[float(x) for x in v] if isinstance(v, list) else float(v)!r}" for k, v in P.to_dict().items()]
     lines += ["  " + ", ".join(items[i:i + 4]) for i in range(0, len(items), 4)]
     lines += ["", "TUNED:"] + _tuned_lines(spec)
     return _comment(lines)

@@ -19,7 +19,7 @@ import pandas as pd
 
 from controllers import CONTROLLERS
 from model.errors import InputError
-from model.params import write_text_atomic
+from model.params import DeltaParams, write_text_atomic
 from model.scenarios import get_scenario
 from model.trajectories import DEFAULT_TRAJECTORY
 from tuning.cli import (
@@ -218,11 +218,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--duration", type=float, default=10.0, help="horizon [s]")
     add_requirement_options(ap.add_argument_group(REQUIREMENTS_GROUP))
     add_run_options(ap)
+    ap.add_argument("--params", default=None, metavar="FILE.yaml",
+                    help="the plant, also the laws' model (a DeltaParams YAML with its joint friction; default: the "
+                         "paper's robot)")
     a = ap.parse_args(argv)
     reqs = parse_requirements(a.require, a.requirements)
     replay_path(a, *(recorded_path(a.gains) if a.trajectory is None or a.start is None else (None, "")))
     run_options = {"trajectory": a.trajectory, "start": a.start, "disturbance": a.disturbance, "seed": a.seed,
-                   "disturbance_scale": a.disturbance_scale, "drive": drive_overrides(a)}
+                   "disturbance_scale": a.disturbance_scale, "drive": drive_overrides(a),
+                   "params": DeltaParams.from_yaml(a.params) if a.params else None}
     controllers = list(dict.fromkeys(a.controllers))
     scenarios = list(dict.fromkeys(a.scenarios))
     gain_sets(controllers, a.gains)  # validate before any work

@@ -169,6 +169,9 @@ def main(argv: list[str] | None = None) -> int:
                                                              "fraction")
     ap.add_argument("--seed", type=int, default=0, help="with --tune: the sampler's seed")
     ap.add_argument("--out", default=None, metavar="FILE.yaml", help="with --tune: write the final gains here")
+    ap.add_argument("--params", default=None, metavar="FILE.yaml",
+                    help="the plant, also the law's model (a DeltaParams YAML with its joint friction; default: the "
+                         "--gains YAML's model, else the paper's)")
     add_requirement_options(ap.add_argument_group(REQUIREMENTS_GROUP), note="; default: settle within the dwell, "
                             "peak |tau_cmd| within the scenario's tau_max")
     g = ap.add_argument_group("drive (each overrides the scenario's own value)")
@@ -208,8 +211,10 @@ def main(argv: list[str] | None = None) -> int:
     if sc.drive.tau_max is None:
         raise InputError(f"--scenario: scenario {a.scenario} has no torque limit; give --tau-max")
     tau_max, m_load = float(sc.drive.tau_max), float(sc.drive.m_load)
-    params = gf.model if gf is not None else None
-    fr = {"viscous": float(sc.drive.viscous), "coulomb": float(sc.drive.coulomb)}
+    params = DeltaParams.from_yaml(a.params) if a.params else gf.model if gf is not None else None
+    plant = params or DeltaParams()
+    fr = {k: float(np.max(getattr(plant, k))) if getattr(sc.drive, k) is None else float(getattr(sc.drive, k))
+          for k in ("viscous", "coulomb")}  # the bounds take one coefficient: the largest joint's
     try:
         bound = toppra_bound(base, params, tau_max, m_load, **fr)
         ref_bound = profile_bound(base, params, tau_max, m_load, **fr)
@@ -237,7 +242,7 @@ def main(argv: list[str] | None = None) -> int:
     print("scan, then bisection (cycle times tried):")
     print(format_table(scan_table(runs)))
     if a.tune:
-        best, gains = tune_rounds(a, base, gains, best, reqs, drive, search, hi)
+        best, gains = tune_rounds(a, base, gains, best, reqs, drive, search, hi, params)
     if best is None:
         print(f"shortest cycle: none from {hi:.4f} s down to {bound:.4f} s meets the requirements")
     else:
@@ -255,14 +260,15 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def tune_rounds(a, base: PickCycle, gains, best: float | None, reqs, drive, search, hi: float):
+def tune_rounds(a, base: PickCycle, gains, best: float | None, reqs, drive, search, hi: float, params=None):
     """--tune: at most --rounds rounds of (tune at (1 - step) x the shortest cycle, search again), kept while the
     shortest cycle shrinks; the final gains are written to --out."""
     tuned_file = None
     for k in range(a.rounds):
         target = best * (1 - a.step) if best is not None else hi  # none feasible yet: start at the scan's top
         req = (Requirement("conv", None), Requirement("rms", None), Requirement("settle", base.dwell), *reqs)
-        problem = Problem(controller=a.controller, scenarios=(a.scenario,), trajectory=base.replace(cycle_time=target),
+        problem = Problem(controller=a.controller, scenarios=(a.scenario,), params=params,
+                          trajectory=base.replace(cycle_time=target),
                           duration=max(horizon(base.replace(cycle_time=target), a.cycles), 1.001), requirements=req,
                           drive=drive)
         res = tune(problem, n_trials=a.tune, seed=a.seed + k)

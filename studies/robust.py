@@ -18,7 +18,7 @@ from tqdm import tqdm
 from controllers.closed_loop import shared_loop
 from controllers.results import SHOWN_METRICS
 from model.errors import InputError
-from model.params import write_text_atomic
+from model.params import DeltaParams, write_text_atomic
 from model.scenarios import get_scenario
 from model.trajectories import DEFAULT_TRAJECTORY
 from tuning.cli import (
@@ -44,11 +44,11 @@ METRICS = ("ise", "rms_err_after_1s", "max_err_after_1s", "convergence_time", "p
 def robust_samples(controller: str, scenario: int, n: int, seed: int, gains_path: str | None = None,
                    duration: float = 10.0, trajectory: str = DEFAULT_TRAJECTORY, start: str = "home",
                    disturbance: str = "scenario", disturbance_scale: float = 1.0,
-                   drive: dict | None = None) -> pd.DataFrame:
+                   drive: dict | None = None, params: DeltaParams | None = None) -> pd.DataFrame:
     """Each draw replaces the payload, the paper disturbance's phase and the noise seed of the scenario."""
     gains = load_gains(gains_path, controller=controller).gains if gains_path else None
     base = get_scenario(scenario, disturbance, seed=seed, scale=disturbance_scale, **(drive or {}))
-    loop = shared_loop(controller, base.settings.replace(trajectory=trajectory))
+    loop = shared_loop(controller, base.settings.replace(trajectory=trajectory), params)
     rows = []
     for i, d in enumerate(tqdm(draws(n, seed), file=sys.stderr, unit="sample", mininterval=0.5)):
         res = loop.run(gains, d.apply(base), start=start, duration=duration, dt=1e-3)
@@ -111,6 +111,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--duration", type=float, default=10.0, metavar="S", help="horizon [s]")
     ap.add_argument("--out", default="runs/robust", help="output folder")
     add_run_options(ap, seed=False)
+    ap.add_argument("--params", default=None, metavar="FILE.yaml",
+                    help="the plant, also the law's model (a DeltaParams YAML with its joint friction; default: the "
+                         "paper's robot)")
     a = ap.parse_args(argv)
     if a.samples < 1:
         raise InputError(f"--samples: expected at least 1, got {a.samples}")
@@ -119,7 +122,8 @@ def main(argv: list[str] | None = None) -> int:
     check_output_dir(a.out, "--out")
     t0 = time.perf_counter()
     samples = robust_samples(a.controller, a.scenario, a.samples, a.seed, a.gains, a.duration, a.trajectory, a.start,
-                             a.disturbance, a.disturbance_scale, drive_overrides(a))
+                             a.disturbance, a.disturbance_scale, drive_overrides(a),
+                             DeltaParams.from_yaml(a.params) if a.params else None)
     q = quantiles(samples)
     label = Path(a.gains).stem if a.gains else "default gains"
     print(f"{a.controller} ({label}), scenario {a.scenario}, {a.samples} samples (seed {a.seed}), "

@@ -143,7 +143,10 @@ def plant_nominals(loop: ClosedLoop, scenario: Scenario) -> dict[str, float]:
     P, dr = loop.plant.params, scenario.drive
     return {"m_load": P.m_load + dr.m_load, "m1": P.m1 * dr.mismatch_m1, "m2": P.m2 * dr.mismatch_m_b,
             "I_ly": float(P.I_ly) * dr.mismatch_I_ly, "disturbance": scenario.disturbance.scale
-            if scenario.disturbance.kind == "paper" else 0.0, "viscous": dr.viscous, "coulomb": dr.coulomb}
+            if scenario.disturbance.kind == "paper" else 0.0,
+            # a shared coefficient: the drive's, else the plant's joints' mean
+            "viscous": float(np.mean(P.viscous)) if dr.viscous is None else dr.viscous,
+            "coulomb": float(np.mean(P.coulomb)) if dr.coulomb is None else dr.coulomb}
 
 
 def plant_directions(loop: ClosedLoop, scenario: Scenario) -> list[Direction]:

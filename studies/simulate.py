@@ -59,6 +59,7 @@ def simulate(
     dt: float = 1e-3,
     formulation: str | None = None,
     drive: dict | None = None,
+    plant: DeltaParams | None = None,
 ) -> SimResult:
     """The run `python -m studies.simulate` makes, for other commands and tests to reuse: the command's
     conditions turned into a scenario and loop settings, then one `controllers.simulate` run.
@@ -83,6 +84,8 @@ def simulate(
         The plant model (the scenario's when None).
     drive : dict, optional
         Drive fields that replace the scenario's (as `tuning.cli.drive_overrides` returns them).
+    plant : DeltaParams, optional
+        The plant when it is not `params`, the controller's model (a replay of gains on a true robot).
 
     Returns
     -------
@@ -105,6 +108,9 @@ def simulate(
     if gains_path is not None:
         gains = load_gains(gains_path, controller=controller).gains
     params = params or DeltaParams()
+    nominal = None
+    if plant is not None and plant != params:
+        params, nominal = plant, params
     sc = get_scenario(scenario, disturbance, seed=seed or 0, scale=disturbance_scale, **(drive or {}))
     settings = sc.settings.replace(formulation=formulation, trajectory=trajectory)
     robot = DeltaRobot(params)
@@ -113,7 +119,8 @@ def simulate(
         check_path(trajectory, robot, duration)
     if settings.options is None:  # a single run reports what the solver said (tuning keeps it quiet)
         settings = settings.replace(options=dataclasses.replace(DEFAULT_OPTIONS, warnings=True))
-    return run_loop(controller, gains, sc, duration=duration, dt=dt, start=start, params=params, settings=settings)
+    return run_loop(controller, gains, sc, duration=duration, dt=dt, start=start, params=params, nominal=nominal,
+                    settings=settings)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -123,8 +130,13 @@ def main(argv: list[str] | None = None) -> int:
                     help="1 nominal, 2 disturbed, 3 drive limits, 4 robust")
     ap.add_argument("--gains", help="gains YAML (as exported by tuning.search); its model, formulation and "
                                     "requirements are the replay's unless a flag says otherwise")
-    ap.add_argument("--params", help="plant parameters YAML (DeltaParams); default: the --gains YAML's model, "
-                                     "else the paper's")
+    ap.add_argument("--params", help="plant parameters YAML (DeltaParams, with its joint friction, as "
+                                     "studies.identify writes it), also the law's model; default: the --gains "
+                                     "YAML's model, else the paper's")
+    ap.add_argument("--plant", metavar="FILE.yaml",
+                    help="replay on this plant (a DeltaParams YAML) while the law keeps its model (--params, else "
+                         "the --gains YAML's, else the paper's): gains tuned on one model, run on the true robot; "
+                         "the verdict's baseline is the default gains on the same plant and model")
     add_run_options(ap)
     ap.add_argument("--duration", type=float, default=10.0, help="horizon [s]")
     ap.add_argument("--dt", type=float, default=1e-3, help="output step [s]")
@@ -151,15 +163,16 @@ def main(argv: list[str] | None = None) -> int:
     a.controller = a.controller or "bsmc"
     replay_path(a, gf, a.gains)
     rp = replay_conditions(a, gf)
+    plant = DeltaParams.from_yaml(a.plant) if a.plant else None
     if gf is not None:
         note = tuned_conditions_differ(gf.tuned, a, rp.overrides)
         if note:
             print(f"note: {note}", file=sys.stderr)
     # built before the run: bad requirements are refused before anything is written
-    obj = verdict_objective(a, rp) if a.gains or rp.requirements or rp.max_torque is not None else None
+    obj = verdict_objective(a, rp, plant) if a.gains or rp.requirements or rp.max_torque is not None else None
     res = simulate(
         a.controller, a.scenario, a.gains, rp.params, a.trajectory, a.start, a.disturbance, a.seed,
-        a.disturbance_scale, a.duration, a.dt, rp.formulation, drive_overrides(a),
+        a.disturbance_scale, a.duration, a.dt, rp.formulation, drive_overrides(a), plant,
     )
     print(f"{a.controller}, scenario {a.scenario}, start {a.start}, {a.trajectory}, {a.duration:g} s")
     print(format_metrics(res.metrics()))
@@ -181,7 +194,7 @@ def main(argv: list[str] | None = None) -> int:
         if a.gains:  # the default gains on the same conditions, for comparison
             runs.append((f"{a.controller} default gains", simulate(
                 a.controller, a.scenario, None, rp.params, a.trajectory, a.start, a.disturbance, a.seed,
-                a.disturbance_scale, a.duration, a.dt, rp.formulation, drive_overrides(a))))
+                a.disturbance_scale, a.duration, a.dt, rp.formulation, drive_overrides(a), plant)))
         plot_path_xz(runs, a.path_plot, title=f"{a.controller}, scenario {a.scenario}, {a.trajectory}")
         print(f"path plot: {a.path_plot}")
     if obj is not None:
@@ -277,14 +290,15 @@ def tuned_conditions_differ(tuned: dict, a, overrides: tuple[str, ...] = ()) -> 
     return ("this replay differs from the conditions the gains were tuned on: " + "; ".join(diffs)) if diffs else None
 
 
-def verdict_objective(a, rp: Replay) -> Objective:
+def verdict_objective(a, rp: Replay, plant: DeltaParams | None = None) -> Objective:
     """The tuner's objective on the replay's conditions, as tuning.search builds it for its verdict table."""
     sampled = get_scenario(a.scenario, **drive_overrides(a)).settings.sampled
     return Objective(a.controller, (a.scenario,), trajectory=a.trajectory, start=a.start,
                      disturbance=a.disturbance, seed=a.seed or 0, requirements=rp.requirements,
                      max_torque=rp.max_torque, disturbance_scale=a.disturbance_scale, duration=a.duration,
                      formulation=rp.formulation or ("ode" if sampled else "reduced"), drive=drive_overrides(a),
-                     params=rp.params)
+                     params=plant if plant is not None else rp.params,
+                     nominal=(rp.params or DeltaParams()) if plant is not None else None)
 
 
 def verdict_text(obj: Objective, gains, res: SimResult) -> str:

@@ -15,6 +15,7 @@ MARKERS = {  # a column or row each table must print
     "dense-output": ("the code it replaced", "mapped once per grid size", "output stage median [ms]"),
     "journal": ("stock Optuna", "open_storage('journal:PATH')", "trials/s median", "2 workers against 1"),
     "coupling": ("mu_1 x2", "ise_2 change [%]", "peak_3 change [%]", "the changed joint's own ISE moved"),
+    "identify": ("viscous1", "2-sigma covers [%]", "worst |error| [%]", "held-out circle log"),
     "default-gains": ("Kp = 600, Kd = 100", "c1 = (25, 10, 10), c2 = (25, 20, 20)", "max |t - paper| [s]"),
 }
 

@@ -50,7 +50,8 @@ def test_every_field_is_a_flag_of_the_search_and_reaches_the_config_and_the_yaml
     stored = {"disturbance_seed": "seed_disturbance"}.get(name, name)
     assert stored in p.config()
     in_yaml = {"requirements": "requirements_stated", "robust_cvar": "robust", "robust_seed": "robust",
-               "disturbance_seed": None}.get(name, name)  # the seed is recorded where it is used (random)
+               "disturbance_seed": None,  # the seed is recorded where it is used (random)
+               "params": None}.get(name, name)  # the plant: the YAML's model section (tests/test_robot.py)
     if in_yaml is not None:
         assert in_yaml in p.tuned()
 

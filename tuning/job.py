@@ -259,6 +259,9 @@ def _open_or_create(cfg: SearchConfig, storage, name: str) -> tuple[optuna.Study
             break  # trials have run: not a study being created
         time.sleep(pause)  # polls the storage, which has no notification
         pause = min(2 * pause, 0.2)
+    if old is not None and {k: v for k, v in old.items() if v is not None} == {k: v for k, v in cc.items()
+                                                                             if v is not None}:
+        old = cc  # a field added since, at its default (None), is the same objective
     if old is not None and old != cc:
         was, now = old.get("trajectory"), cc.get("trajectory")
         if was != now and all(isinstance(v, dict) and v.get("kind") == "table" for v in (was, now)):
@@ -408,7 +411,8 @@ class TuningResult:
             raise ValueError("no complete trial to save")
         path = Path(path)
         obj = self.objective or self.problem.objective()
-        export(path, self.study, t, self.problem, self.storage_label, params=params,
+        export(path, self.study, t, self.problem, self.storage_label,
+               params=params if params is not None else self.problem.params,
                requirements=plain(self.verdict_rows, f"trial {t.number}") if self.verdict_rows
                else tuner_rows(obj, t), feasible=self.feasible)
         return path

@@ -113,6 +113,7 @@ class Objective:
     robust_cvar: float | None = None  # alpha: CVaR of the K draws instead of their mean
     robust_seed: int = 0
     params: DeltaParams | None = None  # the plant (the paper's when None); the controller's model is the plant's
+    nominal: DeltaParams | None = None  # the controller's model when it is not the plant (a replay on a true plant)
     _loops: dict[LoopSettings, ClosedLoop] = field(default_factory=dict, init=False, repr=False)
     _baseline: dict[str, Any] | None = field(default=None, init=False, repr=False)
     draws_completed: int = field(default=0, init=False, repr=False, compare=False)  # of the running evaluation
@@ -160,7 +161,7 @@ class Objective:
         thread's earlier jobs)."""
         settings = self.loop_settings(sc)
         if settings not in self._loops:
-            self._loops[settings] = shared_loop(self.controller, settings, self.params)
+            self._loops[settings] = shared_loop(self.controller, settings, self.params, self.nominal)
         return self._loops[settings]
 
     def prepare(self) -> None:

@@ -31,6 +31,7 @@ from model.dae import FORMULATIONS
 from model.disturbances import DISTURBANCE_KINDS
 from model.errors import InputError
 from model.motion import PickCycle, TablePath
+from model.params import DeltaParams
 from model.robot import DeltaRobot
 from model.scenarios import SCENARIOS, get_scenario
 from model.trajectories import (
@@ -127,6 +128,28 @@ def _read_trajectory(a: argparse.Namespace, dest: str) -> Trajectory:
     return read_trajectory(a, dest)
 
 
+def _add_params(g, dest: str, default) -> None:
+    g.add_argument("--params", dest=dest, default=None, metavar="FILE.yaml",
+                   help="the plant: a DeltaParams YAML with its joint friction (as studies.identify writes it; the "
+                        "controller's model is the same robot); a drive flag (--viscous, --coulomb) given replaces "
+                        "the file's friction, --m-load adds a payload the controller does not know (default: the "
+                        "paper's robot, no friction)")
+
+
+def _read_params(a: argparse.Namespace, dest: str) -> DeltaParams | None:
+    path = getattr(a, dest)
+    if path is None:
+        return None
+    try:
+        return DeltaParams.from_yaml(path)
+    except InputError as exc:
+        raise InputError(f"--params: {exc}") from None
+
+
+def _params_config(p, v: DeltaParams | None) -> dict | None:
+    return None if v is None or v == DeltaParams() else v.to_dict()
+
+
 def _add_seed(flag: str, what: str) -> Callable:
     def add(g, dest: str, default) -> None:
         g.add_argument(flag, dest=dest, type=int, default=None, metavar="N",
@@ -180,6 +203,10 @@ class Problem:
     robust, robust_cvar, robust_seed : int, float or None, int
         Score each scenario over `robust` random draws (0: off), by their mean or the CVaR at alpha `robust_cvar`;
         the draws' seed.
+    params : DeltaParams or None
+        The plant, with its joint friction (None: the paper's robot without friction). The controller's nominal
+        model is the same robot; the drive's mismatch factors and payload (`drive`) act on top of it, and a
+        drive's own friction replaces the plant's. The control laws model no friction.
 
     Raises
     ------
@@ -239,6 +266,8 @@ class Problem:
     robust_seed: int = field(default=0, metadata=option(
         "--robust-seed", add=_add_seed("--robust-seed", "the robust draws"), read=_read_seed,
         config=lambda p, v: v if p.robust else None))
+    params: DeltaParams | None = field(default=None, metadata=option(  # the plant; None: the paper's robot
+        "--params", add=_add_params, read=_read_params, config=_params_config))
 
     def __post_init__(self) -> None:
         set_ = lambda name, v: object.__setattr__(self, name, v)  # noqa: E731 (frozen: normalise once)
@@ -313,6 +342,10 @@ class Problem:
                 raise ProblemError("requirements", f"{r} needs a place point: the pick cycle (trajectory 'pick'), "
                                                    f"not {trajectory_label(traj)}")
         set_("requirements", reqs)
+        if self.params is not None and not isinstance(self.params, DeltaParams):
+            raise ProblemError("params", f"expected a DeltaParams or None, got {self.params!r}")
+        if self.params == DeltaParams():
+            set_("params", None)  # the paper's robot, named one way
         if not isinstance(self.drive, Mapping):
             raise ProblemError("drive", f"expected a mapping of Drive fields, got {self.drive!r}")
         set_("drive", _FrozenDict(sorted(self.drive.items())))
@@ -331,7 +364,7 @@ class Problem:
             self.disturbance, seed=self.disturbance_seed, max_torque=self.max_torque,
             requirements=self.requirements, disturbance_scale=self.disturbance_scale, duration=self.duration,
             formulation=self.formulation, drive=dict(self.drive), robust=self.robust, robust_cvar=self.robust_cvar,
-            robust_seed=self.robust_seed,
+            robust_seed=self.robust_seed, params=self.params,
         )
 
     def config(self) -> dict[str, Any]:
@@ -368,6 +401,8 @@ class Problem:
             name += f"-{self.disturbance}" + (f"{self.disturbance_seed}" if self.disturbance == "random" else "")
         if self.duration != 10.0:
             name += f"-T{self.duration:g}"
+        if self.params is not None:  # another robot: by a hash of its parameters (the full set is in the config)
+            name += "-robot" + hashlib.sha1(repr(sorted(self.params.to_dict().items())).encode()).hexdigest()[:6]
         for f in dataclasses.fields(self):  # fields a subclass adds: tagged when not at their default
             if f.name not in _NAMED and getattr(self, f.name) != _default(f):
                 name += f"-{f.name}{_plain(getattr(self, f.name))}"
@@ -390,6 +425,7 @@ class Problem:
                           "common_random_numbers": True} if self.robust else None)
         out.pop("robust_cvar")
         out.pop("robust_seed")
+        out.pop("params")  # the YAML's model section holds the plant
         if self.disturbance == "random":
             out["disturbance_seed"] = int(self.disturbance_seed)
         else:
@@ -402,7 +438,8 @@ class Problem:
 
 _NAMED = {"controller", "scenarios", "cost", "effort_weight", "max_torque", "robust", "robust_cvar", "drive",
           "disturbance_scale", "requirements", "trajectory", "start", "disturbance", "disturbance_seed", "duration",
-          "multi_objective", "formulation", "robust_seed"}  # Problem.study_name's own tags (or none, by design)
+          "multi_objective", "formulation", "robust_seed",
+          "params"}  # Problem.study_name's own tags (or none, by design)
 
 
 class _FrozenDict(dict):

@@ -16,6 +16,8 @@ Experiments (`all` runs every one, in this order):
   forked worker processes on one study).
 - coupling: BSMC, scenario 2: each gain of one joint doubled from the default gains in turn, and
   the change of every joint's ISE and peak torque (why the default sampler tunes joint by joint).
+- identify: studies.identify on 20 simulated figure-eight logs of a known robot (0.3 kg payload, I_ly x 1.2,
+  joint friction): each parameter's error, the 2-sigma coverage, the residual on a held-out circle log.
 - default-gains: the grid search behind the default PD and backstepping gains (scenario 1 from home),
   ranked by the distance of the convergence times to the paper's.
 
@@ -43,13 +45,14 @@ from studies.experiments.coupling import exp_coupling
 from studies.experiments.default_gains import exp_default_gains
 from studies.experiments.dense_output import exp_dense_output
 from studies.experiments.idas_options import exp_idas_options
+from studies.experiments.identify import exp_identify
 from studies.experiments.jit_flags import exp_jit_flags
 from studies.experiments.journal import exp_journal
 from tuning.cli import ArgumentParser
 from tuning.tables import format_table
 
 __all__ = ["EXPERIMENTS", "Config", "exp_batching", "exp_coupling", "exp_default_gains", "exp_dense_output",
-           "exp_idas_options", "exp_jit_flags", "exp_journal", "header", "main", "selected"]
+           "exp_idas_options", "exp_identify", "exp_jit_flags", "exp_journal", "header", "main", "selected"]
 
 EXPERIMENTS: dict[str, Callable[[Config], tuple[str, pd.DataFrame, list[str]]]] = {
     "jit-flags": exp_jit_flags,
@@ -59,6 +62,7 @@ EXPERIMENTS: dict[str, Callable[[Config], tuple[str, pd.DataFrame, list[str]]]] 
     "journal": exp_journal,
     "coupling": exp_coupling,
     "default-gains": exp_default_gains,
+    "identify": exp_identify,
 }
 
 

@@ -1,0 +1,71 @@
+"""identify: studies.identify on simulated logs of a known robot: recovery, calibration and validation."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+
+from controllers import simulate
+from model.params import DeltaParams
+from model.scenarios import get_scenario
+from model.trajectories import resolve_trajectory
+from studies.experiments.common import Config
+from studies.identify import NAMES, Log, fit, phys_of, torque_residual
+
+PAPER = DeltaParams()
+#: The issue's robot: a 0.3 kg payload, I_ly x 1.2, viscous 0.05 N m s/rad and Coulomb 0.1 N m per joint.
+TRUTH = PAPER.replace(I_ly=1.2 * PAPER.I_ly, m_load=0.3, viscous=0.05, coulomb=0.1)
+
+
+def simulated_log(seed: int, trajectory: str = "figure8", truth: DeltaParams = TRUTH, duration: float = 10.0) -> Log:
+    """A drive log as a real one would be: BSMC's default gains on the paper's model driving `truth`, sensed as in
+    scenario 4 (2^17-count encoder, 1e-4 rad noise with this seed, 1 kHz, one-sample delay), no disturbance; the
+    sensed angles and the applied torques."""
+    sc = get_scenario(4, "none", noise_seed=seed, m_load=0.0)
+    r = simulate("bsmc", None, sc, duration=duration, dt=1e-3, params=truth, nominal=PAPER,
+                 settings=sc.settings.replace(trajectory=resolve_trajectory(trajectory)))
+    return Log(f"{trajectory}, seed {seed}", r.t, r.theta_meas, r.tau)
+
+
+def exp_identify(cfg: Config) -> tuple[str, pd.DataFrame, list[str]]:
+    """identify: 20 noise seeds (quick: 3) of a 10-s figure-eight log of `TRUTH`, each fitted alone: per parameter
+    the error against the truth (median and worst, %) and how often the printed 2-sigma interval covers the truth;
+    then the fit of seed 1 on a held-out circle log (seed 1001): the torque residual against the truth's.
+
+    Parameters
+    ----------
+    cfg : Config
+        quick: 3 seeds.
+
+    Returns
+    -------
+    title : str
+    table : pandas.DataFrame
+        One row per parameter.
+    notes : list of str
+        The parameters within 3 % in every seed, the coverage over all pairs, and the validation ratio.
+    """
+    seeds = range(1, 4 if cfg.quick else 21)
+    truth = phys_of(TRUTH)
+    errs, covered, fits = [], [], []
+    for s in seeds:
+        f = fit([simulated_log(s)])
+        fits.append(f)
+        errs.append((f.estimate - truth) / truth)
+        covered.append(np.abs(f.estimate - truth) <= 2 * f.stderr)
+    errs, covered = np.array(errs), np.array(covered)
+    table = pd.DataFrame({"parameter": NAMES, "truth": truth,
+                          "median error [%]": 100 * np.median(errs, axis=0),
+                          "worst |error| [%]": 100 * np.max(np.abs(errs), axis=0),
+                          "2-sigma covers [%]": 100 * np.mean(covered, axis=0),
+                          "median 1-sigma [%]": 100 * np.median([f.stderr / truth for f in fits], axis=0)})
+    held = simulated_log(1001, "circle")
+    r_fit = torque_residual(held, fits[0].estimate)
+    r_true = torque_residual(held, truth)
+    within = [n for n, e in zip(NAMES, np.max(np.abs(errs), axis=0)) if e <= 0.03]
+    notes = [f"within 3 % in all {len(seeds)} seeds: {', '.join(within) or 'none'} ({len(within)} of 9)",
+             f"2-sigma coverage over the {covered.size} seed and parameter pairs: {100 * covered.mean():.1f} %",
+             f"held-out circle log: torque residual RMS of the fit {np.mean(r_fit):.4g} N m against the truth's "
+             f"{np.mean(r_true):.4g} N m (ratio {np.mean(r_fit) / np.mean(r_true):.3f})"]
+    return (f"identify: studies.identify on {len(seeds)} simulated 10-s figure-eight logs (BSMC default gains, "
+            "scenario 4 sensing, no disturbance)", table, notes)
