@@ -213,8 +213,10 @@ def main(argv: list[str] | None = None) -> int:
     tau_max, m_load = float(sc.drive.tau_max), float(sc.drive.m_load)
     params = DeltaParams.from_yaml(a.params) if a.params else gf.model if gf is not None else None
     plant = params or DeltaParams()
-    fr = {k: float(np.max(getattr(plant, k))) if getattr(sc.drive, k) is None else float(getattr(sc.drive, k))
-          for k in ("viscous", "coulomb")}  # the bounds take one coefficient: the largest joint's
+    # the bounds take one coefficient: the smallest joint's, so that they stay lower bounds
+    fr = {k: float(np.min(getattr(plant, k))) if getattr(sc.drive, k) is None else float(getattr(sc.drive, k))
+          for k in ("viscous", "coulomb")}
+    m_load = plant.m_load + m_load  # the file's payload (the law knows it) and the drive's (it does not)
     try:
         bound = toppra_bound(base, params, tau_max, m_load, **fr)
         ref_bound = profile_bound(base, params, tau_max, m_load, **fr)

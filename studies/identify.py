@@ -17,6 +17,7 @@ filter and the within-sample reconstruction leave), which docs/identify.md measu
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import sys
 from dataclasses import dataclass
@@ -26,6 +27,7 @@ import casadi as ca
 import numpy as np
 import pandas as pd
 
+from model.disturbances import DISTURBANCE_KINDS
 from model.errors import InputError
 from model.params import DeltaParams, write_text_atomic
 from model.robot import DeltaRobot
@@ -80,7 +82,7 @@ def read_log(path: str | Path, columns: dict[str, str] | None = None) -> Log:
     theta1..3. Raises LogError naming the file and the row (2 = the first after the header) or column."""
     path = Path(path)
     try:
-        df = pd.read_csv(path)
+        df = pd.read_csv(path, skip_blank_lines=False)  # a blank line keeps its row number (and is refused)
     except FileNotFoundError:
         raise LogError(f"--log: {path}: no such file") from None
     except (OSError, ValueError, pd.errors.ParserError, UnicodeDecodeError) as exc:
@@ -94,6 +96,9 @@ def read_log(path: str | Path, columns: dict[str, str] | None = None) -> Log:
         if col not in df.columns:
             raise LogError(f"--log: {path}: missing column {col!r}" + (f" (for {c})" if col != c else "")
                            + f"; expected {', '.join(LOG_COLUMNS)} (--columns maps other names)")
+    blank = df.isna().all(axis=1).to_numpy()
+    n = len(df) - int(np.argmin(blank[::-1])) if blank.any() and not blank.all() else len(df)
+    df = df.iloc[:n]  # blank lines at the end are fine
     data = {}
     for c in LOG_COLUMNS:
         col = names.get(c, c)
@@ -166,7 +171,8 @@ def filtered(log: Log, reg: Regressor, phys: np.ndarray, cutoff: float = CUTOFF,
     Y[:, :, 6:] = lp(whole[:, :, 6:])
     t = log.t
     i = np.arange(len(t))
-    keep = (t >= t[0] + skip) & (i > n // 2 + 1) & (i < len(t) - n // 2 - 1)
+    # the Coulomb columns are filtered after their inputs were (the angle, the ripple): drop a whole filter length
+    keep = (t >= t[0] + skip) & (i > n + 1) & (i < len(t) - n - 1)
     if keep.sum() < 10:
         raise LogError(f"--log: {log.source}: nothing left after the first {skip:g} s and the filter's ends")
     return Y[keep], tau[keep], dth[keep]
@@ -241,6 +247,7 @@ class Fit:
     singular: np.ndarray
     unidentified: np.ndarray
     samples: int
+    bias: np.ndarray | None = None  # subtracted by `bootstrap` (None: not bootstrapped)
 
     def to_pandas(self) -> pd.DataFrame:
         return pd.DataFrame({"parameter": NAMES, "unit": UNITS, "estimate": self.estimate, "stderr": self.stderr,
@@ -346,6 +353,54 @@ def torque_residual(log: Log, theta9: np.ndarray, robot: DeltaRobot | None = Non
     return np.array([math.sqrt(np.mean(r[j::3][mask[j::3]] ** 2)) for j in range(3)])
 
 
+@dataclass(frozen=True)
+class LogLoop:
+    """The closed loop that made a log, for replaying it on a model: the law and its gains (None: defaults), the
+    scenario (its drive and sensing), the path, and the law's own model (the prior: what the drive's controller
+    was built on)."""
+
+    controller: str = "bsmc"
+    gains: object = None
+    scenario: object = None  # a Scenario
+    trajectory: object = "figure8"
+    nominal: DeltaParams | None = None
+
+    def log(self, plant: DeltaParams, duration: float, dt: float, noise_seed: int) -> Log:
+        """A log of this loop on `plant`: the sensed angles (the plant's where the loop senses none) and the
+        applied torques, on the grid 0, dt, ..., duration."""
+        from controllers import simulate
+
+        sc = dataclasses.replace(self.scenario, drive=self.scenario.drive.replace(noise_seed=noise_seed))
+        r = simulate(self.controller, self.gains, sc, duration=duration, dt=dt, params=plant, nominal=self.nominal,
+                     settings=sc.settings.replace(formulation="ode", trajectory=self.trajectory))
+        return Log(f"bootstrap {noise_seed}", r.t, r.theta if r.theta_meas is None else r.theta_meas, r.tau)
+
+
+def bootstrap(f: Fit, logs: list[Log], prior: DeltaParams, loop: LogLoop, k: int, robot: DeltaRobot | None = None,
+              cutoff: float = CUTOFF, skip: float = SKIP, coulomb_eps: float = COULOMB_EPS,
+              seed: int = 1000) -> Fit:
+    """A parametric bootstrap of the fit: k logs of `loop` on the fitted robot (new noise seeds), each fitted as
+    the logs were. Their mean minus the fitted robot's parameters is the method's own bias (what the filter, the
+    within-sample reconstruction and the noise in the regressor leave), which is subtracted; their spread, with
+    the bias's own uncertainty, is added to the standard errors. This is what makes the 2-sigma intervals
+    calibrated (docs/identify.md); it assumes the loop is the one that ran."""
+    truth = fitted_params(f.estimate, prior)
+    truth_of = phys_of(truth)
+    refits = []
+    for i in range(k):
+        sims = []
+        for j, log in enumerate(logs):
+            h = float(np.mean(np.diff(log.t)))
+            T = math.floor((log.t[-1] - log.t[0]) / h + 1e-9) * h
+            sims.append(loop.log(truth, T, h, seed + 100 * j + i))
+        refits.append(fit(sims, robot, cutoff, skip, coulomb_eps).estimate)
+    R = np.array(refits)
+    bias = R.mean(axis=0) - truth_of
+    spread = R.var(axis=0, ddof=1) if k > 1 else np.zeros_like(truth_of)
+    cov = f.cov + np.diag(spread / k)  # the fit's own noise (HAC), and the uncertainty of the bias's estimate
+    return dataclasses.replace(f, estimate=f.estimate - bias, stderr=np.sqrt(np.diag(cov)), cov=cov, bias=bias)
+
+
 def fitted_params(est: np.ndarray, prior: DeltaParams) -> DeltaParams:
     """A DeltaParams with the fitted base parameters and friction: the geometry and the forearm mass m2 from the
     prior (the logs cannot separate m2 from the others), then I_ly, mp and m1 solved from m_a, m_p and k_g; the
@@ -388,12 +443,19 @@ def main(argv: list[str] | None = None) -> int:
                          "of --controller on --trajectory on the fitted model against its angles")
     ap.add_argument("--compare-params", default=None, metavar="FILE.yaml",
                     help="with --validate: also the torque residual these parameters give on the held-out log")
-    g = ap.add_argument_group("the held-out log's loop (for the closed-loop replay)")
+    ap.add_argument("--bootstrap", type=int, default=0, metavar="K",
+                    help="correct the fit's own bias and calibrate its standard errors by K simulated logs of the "
+                         "logs' loop on the fitted robot (about 2.5 s each; needs the loop's flags below; 0: off)")
+    g = ap.add_argument_group("the loop that made the logs (for --bootstrap and the closed-loop replay of "
+                              "--validate); the law's model is the prior, --params")
     g.add_argument("--controller", default="bsmc", help="the law that ran (its default gains, or --gains)")
     g.add_argument("--gains", default=None, metavar="FILE.yaml", help="the gains that ran")
-    g.add_argument("--trajectory", default="circle", help="the reference that ran")
+    g.add_argument("--trajectory", default="figure8", help="the reference of the --log files")
+    g.add_argument("--validate-trajectory", default="circle", help="the reference of the --validate log")
     g.add_argument("--scenario", type=parse_scenario, default=1,
                    help="the scenario whose drive and sampling ran (its drive flags below replace its own)")
+    g.add_argument("--disturbance", default="scenario", choices=("scenario",) + DISTURBANCE_KINDS,
+                   help="the joint-torque disturbance that acted (scenario: the scenario's own)")
     add_drive_options(ap)
     a = ap.parse_args(argv)
     check_output_file(a.out, "--out")
@@ -407,7 +469,12 @@ def main(argv: list[str] | None = None) -> int:
     held = read_log(a.validate, cols) if a.validate else None
     compare = DeltaParams.from_yaml(a.compare_params) if a.compare_params else None
     robot = DeltaRobot(prior)
+    if a.bootstrap < 0:
+        raise InputError(f"--bootstrap: expected K >= 0 simulated logs, got {a.bootstrap}")
+    loop = log_loop(a, prior)
     f = fit(logs, robot, a.cutoff, a.skip, a.coulomb_eps)
+    if a.bootstrap:
+        f = bootstrap(f, logs, prior, loop, a.bootstrap, robot, a.cutoff, a.skip, a.coulomb_eps)
     fitted = fitted_params(f.estimate, prior)
     print(f"{len(logs)} log(s), {f.samples} filtered samples ({a.cutoff:g} Hz low-pass, the first {a.skip:g} s "
           "left out); the nine parameters that the logs identify (docs/identify.md), with their standard errors:")
@@ -418,6 +485,12 @@ def main(argv: list[str] | None = None) -> int:
     print("not identified apart (fixed from the prior, m2 = "
           f"{prior.m2:g} kg): m1 against m_b in k_g, I_ly against m_b in m_a, mp against m_load and m_b in m_p")
     print(f"residual RMS per joint [N m]: {', '.join(f'{v:.4g}' for v in f.residual_rms)}")
+    if f.bias is not None:
+        print(f"bootstrap ({a.bootstrap} simulated logs of the loop on the fitted robot): the fit's own bias, "
+              "subtracted, in % of each estimate: " + ", ".join(f"{n} {100 * b / e:+.3g}" for n, b, e in
+                                                               zip(NAMES, f.bias, f.estimate)))
+    else:
+        print("standard errors without --bootstrap: the noise's only, not the method's own bias (docs/identify.md)")
     print(f"condition of the scaled regressor: {f.singular[0] / f.singular[-1]:.3g}")
     if held is not None:
         rows = [("fitted", torque_residual(held, f.estimate, robot, a.cutoff, a.skip, a.coulomb_eps)),
@@ -429,7 +502,7 @@ def main(argv: list[str] | None = None) -> int:
         print(format_table(pd.DataFrame([{"model": n, "joint 1": f"{r[0]:.4g}", "joint 2": f"{r[1]:.4g}",
                                           "joint 3": f"{r[2]:.4g}", "mean": f"{np.mean(r):.4g}"}
                                          for n, r in rows])))
-        print(closed_loop_line(held, fitted, a))
+        print(closed_loop_line(held, fitted, loop, a))
     header = "".join(f"# {n} = {e:.6g} +- {s:.2g} {u} (1 sigma)\n" for n, e, s, u in
                      zip(NAMES, f.estimate, f.stderr, UNITS))
     import yaml
@@ -440,25 +513,34 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def closed_loop_line(held: Log, fitted: DeltaParams, a) -> str:
-    """The held-out log's controller and reference replayed on the fitted model, against the log's angles."""
-    from controllers import simulate
+def log_loop(a, prior: DeltaParams) -> LogLoop:
+    """The loop the flags describe (the law's model: the prior)."""
     from model.scenarios import get_scenario
     from model.trajectories import resolve_trajectory
     from tuning.gains_io import load_gains
 
     gains = load_gains(a.gains, controller=a.controller).gains if a.gains else None
-    sc = get_scenario(a.scenario, **drive_overrides(a))
-    traj = resolve_trajectory(a.trajectory)
+    return LogLoop(a.controller, gains, get_scenario(a.scenario, a.disturbance, **drive_overrides(a)),
+                   resolve_trajectory(a.trajectory, "--trajectory"), prior)
+
+
+def closed_loop_line(held: Log, fitted: DeltaParams, loop: LogLoop, a) -> str:
+    """The held-out log's controller and reference replayed on the fitted model, against the log's angles."""
+    from model.trajectories import resolve_trajectory
+
+    loop = dataclasses.replace(loop, trajectory=resolve_trajectory(a.validate_trajectory, "--validate-trajectory"))
     h = float(np.mean(np.diff(held.t)))
     T = math.floor((held.t[-1] - held.t[0]) / h + 1e-9) * h
-    r = simulate(a.controller, gains, sc, duration=T, dt=h, params=fitted,
-                 settings=sc.settings.replace(formulation="ode", trajectory=traj))
+    sc = loop.scenario
+    from controllers import simulate
+
+    r = simulate(loop.controller, loop.gains, sc, duration=T, dt=h, params=fitted, nominal=loop.nominal,
+                 settings=sc.settings.replace(formulation="ode", trajectory=loop.trajectory))
     th = np.column_stack([np.interp(held.t - held.t[0], r.t, r.theta[:, j]) for j in range(3)])
     late = held.t - held.t[0] >= a.skip  # as the fit: without the start
     d = (th - held.theta)[late]
-    return (f"closed-loop replay ({a.controller}, {a.trajectory}, scenario {a.scenario}; the law's model is the "
-            f"fitted one) against the held-out angles after {a.skip:g} s: RMS "
+    return (f"closed-loop replay ({loop.controller}, {a.validate_trajectory}, scenario {a.scenario}, its law on the "
+            f"prior's model, the plant the fitted robot) against the held-out angles after {a.skip:g} s: RMS "
             f"{', '.join(f'{1e3 * v:.4g}' for v in np.sqrt(np.mean(d**2, 0)))} mrad, max "
             f"{1e3 * np.max(np.abs(d)):.4g} mrad")
 

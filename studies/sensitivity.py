@@ -29,7 +29,7 @@ from controllers.results import QUAD_NAMES, SETTLE_AFTER
 from model.dae import IntegratorOptions, in_scratch
 from model.disturbances import DisturbanceSpec
 from model.errors import InputError
-from model.params import write_text_atomic
+from model.params import DeltaParams, write_text_atomic
 from model.scenarios import LoopSettings, Scenario, get_scenario
 from model.trajectories import DEFAULT_TRAJECTORY
 from tuning.cli import ArgumentParser, add_trajectory_options, controller_arg, parse_scenario, replay_path, run_cli
@@ -189,7 +189,7 @@ class Sensitivity:
     def __init__(self, controller: str, gains: Gains | None = None, scenario: int = 2,
                  trajectory: str = DEFAULT_TRAJECTORY, start: str = "home", duration: float = 10.0,
                  options: IntegratorOptions = OPTIONS,
-                 fd_options: IntegratorOptions = FD_OPTIONS) -> None:
+                 fd_options: IntegratorOptions = FD_OPTIONS, params: DeltaParams | None = None) -> None:
         get_controller(controller)
         _check_scenario(scenario)
         if start not in START_POSES:
@@ -199,9 +199,11 @@ class Sensitivity:
         t0 = time.perf_counter()
         self.controller, self.duration, self.start = controller, float(duration), start
         self.scenario = get_scenario(scenario)
-        self.loop = ClosedLoop(controller, LoopSettings(formulation="ode", trajectory=trajectory, options=options))
+        self.loop = ClosedLoop(controller, LoopSettings(formulation="ode", trajectory=trajectory, options=options),
+                               params=params)
         self.fd_loop = ClosedLoop(controller, LoopSettings(formulation="ode", trajectory=trajectory,
-                                                           options=fd_options))  # same graph: a JIT cache hit
+                                                           options=fd_options),
+                                  params=params)  # same graph: a JIT cache hit
         self.loop.reference.check_reachable(self.loop.plant, self.duration)
         self.gains = gains if gains is not None else self.loop.gains_cls()
         self.p0 = self.loop.parameters(self.gains, self.scenario)
@@ -374,6 +376,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scenario", type=parse_scenario, default=2, metavar="N",
                     help="1 nominal or 2 disturbed (3 and 4 are refused)")
     add_trajectory_options(ap, None, replay=True)
+    ap.add_argument("--params", default=None, metavar="FILE.yaml",
+                    help="the plant, also the law's model (a DeltaParams YAML with its joint friction; default: the "
+                         "--gains YAML's model, else the paper's)")
     ap.add_argument("--start", default=None, choices=START_POSES,
                     help="start pose (default: the gains YAML's recorded start, else home)")
     ap.add_argument("--duration", type=float, default=10.0, metavar="S", help="horizon [s], whole seconds")
@@ -392,7 +397,8 @@ def main(argv: list[str] | None = None) -> int:
     if not (math.isfinite(a.fd_step) and 0 < a.fd_step < 0.1):
         raise InputError(f"--fd-step: expected a relative step in (0, 0.1), got {a.fd_step!r}")
     check_output_dir(a.out, "--out")
-    s = Sensitivity(a.controller, gains, a.scenario, a.trajectory, a.start, a.duration)
+    params = DeltaParams.from_yaml(a.params) if a.params else gf.model if gf is not None else None
+    s = Sensitivity(a.controller, gains, a.scenario, a.trajectory, a.start, a.duration, params=params)
     df, y0 = sensitivity_table(s, a.fd_step)
     wall = time.perf_counter() - t0
     head = (f"{a.controller} ({label}), scenario {a.scenario}, {a.trajectory} from {a.start}, {a.duration:g} s; "

@@ -236,7 +236,8 @@ def replay_conditions(a, gf: GainsFile | None) -> Replay:
     if params is not None and gf.model is not None and params != gf.model:
         y_model = gf.model.to_dict()
         changed = [k for k, v in params.to_dict().items() if v != y_model[k]]
-        over.append(f"plant --params {a.params} (tuned: {', '.join(f'{k}={y_model[k]:g}' for k in changed)})")
+        shown = lambda v: ",".join(f"{x:g}" for x in v) if isinstance(v, list) else f"{v:g}"  # noqa: E731
+        over.append(f"plant --params {a.params} (tuned: {', '.join(f'{k}={shown(y_model[k])}' for k in changed)})")
     formulation = a.formulation
     sampled = get_scenario(a.scenario, **drive_overrides(a)).settings.sampled
     if formulation is not None:

@@ -9,25 +9,29 @@ from model import DeltaParams, DeltaRobot
 from model.scenarios import Drive
 from studies import identify
 from studies.experiments.identify import TRUTH, simulated_log
-from studies.identify import Regressor, fit, phys_of
+from studies.identify import LogLoop, Regressor, bootstrap, fit, phys_of
 from tuning import Problem
 from tuning.cli import run_cli
 from tuning.gains_io import load_gains
 
 
-def test_the_regressor_times_the_parameters_is_the_models_torque():
-    """Y(theta, theta', theta'') p against the model's own inverse dynamics at random states (no friction)."""
+def test_the_regressor_times_the_parameters_is_the_models_torque_plus_friction():
+    """Y(theta, theta', theta'') p against the inverse dynamics written out from the model's terms, Mbar theta'' +
+    cbar + gbar, plus the plant's friction as controllers.drive applies it, at random states."""
     robot = DeltaRobot()
     rng = np.random.default_rng(0)
     P = rng.uniform(-0.2, 0.2, (50, 3)) + [0, 0, -0.7]
     th = np.array([robot.inverse_kinematics(p) for p in P])
     dth, ddth = rng.uniform(-2, 2, (50, 3)), rng.uniform(-20, 20, (50, 3))
-    Y = Regressor(robot)(th, dth, ddth, 0.01)
-    params = DeltaParams(m_load=0.2, I_ly=0.02)
+    eps = 0.01
+    Y = Regressor(robot)(th, dth, ddth, eps)
+    params = DeltaParams(m_load=0.2, I_ly=0.02, viscous=[0.05, 0.06, 0.07], coulomb=[0.1, 0.2, 0.3])
+    plant = DeltaRobot(params)
     for k in range(50):
         p = robot.forward_kinematics(th[k])
-        M, c, g, _ = (np.asarray(v) for v in robot.reduced_phys(th[k], dth[k], p, DeltaRobot(params).phys_vector()))
-        expect = M @ ddth[k] + c.ravel() + g.ravel()
+        M, c, g, _ = (np.asarray(v) for v in plant.reduced(th[k], dth[k], p))
+        friction = np.asarray(params.viscous) * dth[k] + np.asarray(params.coulomb) * np.tanh(dth[k] / eps)
+        expect = M @ ddth[k] + c.ravel() + g.ravel() + friction
         assert np.allclose(Y[k] @ phys_of(params), expect, rtol=1e-10, atol=1e-10)
 
 
@@ -81,15 +85,37 @@ def test_a_simulated_log_of_a_known_robot_is_recovered(logs):
     assert np.all(np.abs(err[3:]) < 0.06), err
 
 
+def test_the_bootstrap_subtracts_the_methods_own_bias(logs):
+    """Without it m_p and joint 1's viscous coefficient are off by the same sign in every seed (docs/identify.md);
+    three simulated logs of the loop on the fitted robot estimate that bias."""
+    from model.scenarios import get_scenario
+    from model.trajectories import resolve_trajectory
+    from studies.experiments.identify import PAPER
+
+    log = identify.read_log(logs / "eight.csv")
+    f0 = fit([log])
+    loop = LogLoop("bsmc", None, get_scenario(4, "none", m_load=0.0), resolve_trajectory("figure8"), PAPER)
+    f = bootstrap(f0, [log], PAPER, loop, 3)
+    truth = phys_of(TRUTH)
+    raw, corrected = np.abs(f0.estimate - truth) / truth, np.abs(f.estimate - truth) / truth
+    for i in (1, 3):  # m_p, viscous1
+        assert corrected[i] < 0.5 * raw[i], (i, raw[i], corrected[i])
+    assert np.all(f.stderr > f0.stderr)  # the spread of the refits is added
+
+
 def test_the_command_writes_a_robot_that_params_reads_and_validates_on_a_held_out_log(logs, tmp_path, capsys):
     out = tmp_path / "robot.yaml"
     rc = run_cli(identify.main, ["--log", str(logs / "eight.csv"), "--out", str(out), "--validate",
-                                 str(logs / "circle.csv"), "--scenario", "4", "--m-load", "0"])
+                                 str(logs / "circle.csv"), "--scenario", "4", "--m-load", "0", "--disturbance", "none",
+                                 "--noise-seed", "1001"])
     text = capsys.readouterr().out
     assert rc == 0, text
     fitted = DeltaParams.from_yaml(out)
     assert abs(fitted.platform_mass - TRUTH.platform_mass) / TRUTH.platform_mass < 0.005
-    assert "validation on" in text and "closed-loop replay" in text
+    assert "validation on" in text
+    replay = next(line for line in text.splitlines() if line.startswith("closed-loop replay"))
+    rms = [float(v) for v in replay.split("RMS ")[1].split(" mrad")[0].split(", ")]
+    assert max(rms) < 3.0, replay  # the held-out angles, within what the sensing and the chattering leave
     rows = {line.split()[0]: float(line.split()[-1]) for line in text.splitlines()
             if len(line.split()) == 5 and line.split()[0] in ("fitted", "prior")}  # the validation table
     assert rows["fitted"] < 0.1 * rows["prior"]  # the paper's robot misses the payload and the friction
@@ -101,6 +127,8 @@ BAD = {  # case -> (CSV text, what the line must name)
     "too short": ("t,theta1,theta2,theta3,tau1,tau2,tau3\n0,0,0,0,0,0,0\n0.001,0,0,0,0,0,0\n", "s of log"),
     "NaN": ("t,theta1,theta2,theta3,tau1,tau2,tau3\n" + "".join(f"{k / 1000},0,0,{'nan' if k == 7 else 0},0,0,0\n"
                                                                for k in range(1500)), "row 9"),
+    "a blank line": ("t,theta1,theta2,theta3,tau1,tau2,tau3\n0,0,0,0,0,0,0\n\n" + "".join(
+        f"{k / 1000},0,0,0,0,0,0\n" for k in range(2, 1500)), "row 3"),
     "t not increasing": ("t,theta1,theta2,theta3,tau1,tau2,tau3\n" + "".join(
         f"{(k if k != 5 else 3) / 1000},0,0,0,0,0,0\n" for k in range(1500)), "row 7"),
     "no excitation": ("t,theta1,theta2,theta3,tau1,tau2,tau3\n" + "".join(
@@ -117,6 +145,27 @@ def test_a_bad_log_exits_2_with_one_line_and_writes_nothing(tmp_path, monkeypatc
     err = capsys.readouterr().err
     assert rc == 2 and len(err.strip().splitlines()) == 1 and named in err, err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["log.csv"]
+
+
+def test_a_replay_on_a_true_plant_keeps_the_yamls_model_and_names_a_per_joint_change(tmp_path, capsys):
+    """--plant: the law keeps the model it was tuned with; --params against a YAML whose model has per-joint friction
+    is a note, not a crash."""
+    from controllers import get_controller
+    from studies import simulate as sim_cmd
+    from tuning.gains_io import GainsFile
+
+    fitted = TRUTH.replace(viscous=[0.05, 0.06, 0.07], I_ly=1.5 * TRUTH.I_ly)  # the law models masses, not friction
+    g = tmp_path / "g.yaml"
+    GainsFile("bsmc", get_controller("bsmc").default_gains(), {"scenarios": [2]}, fitted).write(g)
+    TRUTH.to_yaml(tmp_path / "truth.yaml")
+    common = ["--gains", str(g), "--scenario", "2", "--duration", "2"]
+    assert run_cli(sim_cmd.main, [*common, "--plant", str(tmp_path / "truth.yaml")]) == 0
+    on_truth = capsys.readouterr().out
+    assert run_cli(sim_cmd.main, [*common, "--params", str(tmp_path / "truth.yaml")]) == 0
+    cap = capsys.readouterr()
+    assert "viscous=0.05,0.06,0.07" in cap.err  # the note names what the YAML's model had
+    # --plant truth with the YAML's model differs from truth as both plant and model
+    assert on_truth.splitlines()[2] != cap.out.splitlines()[2]
 
 
 def test_columns_maps_other_names(tmp_path):

@@ -310,7 +310,8 @@ class Problem:
         try:
             traj = resolve_trajectory(self.trajectory)
             if isinstance(traj, TablePath | PickCycle):
-                check_path(traj, DeltaRobot(), self.duration)
+                check_path(traj, DeltaRobot(self.params if isinstance(self.params, DeltaParams) else None),
+                           self.duration)
         except InputError as exc:
             detail = str(exc)
             raise ProblemError("trajectory", detail.removeprefix("trajectory: ")) from None

@@ -281,7 +281,8 @@ class SmoothProblem:
         for s in obj.scenarios:
             sc = obj.scenario(s)
             loop = ClosedLoop(obj.controller, sc.settings.replace(formulation="ode", trajectory=obj.trajectory,
-                                                                  options=self.options))
+                                                                  options=self.options),
+                              params=obj.params, nominal=obj.nominal)
             bnd = obj.bounds(s)
             lim = tuner_bound("peak", bnd["peak"]) * (1.0 - PEAK_EXTRA)  # NaN: no peak requirement
             base = obj.default_gains
