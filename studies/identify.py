@@ -397,7 +397,9 @@ def bootstrap(f: Fit, logs: list[Log], prior: DeltaParams, loop: LogLoop, k: int
     R = np.array(refits)
     bias = R.mean(axis=0) - truth_of
     spread = R.var(axis=0, ddof=1) if k > 1 else np.zeros_like(truth_of)
-    cov = f.cov + np.diag(spread / k)  # the fit's own noise (HAC), and the uncertainty of the bias's estimate
+    # the estimator's spread as the refits show it (the HAC formula, which assumes an unbiased method, overstated
+    # it by about 1.5x on the logs of docs/identify.md), and the uncertainty of the bias's estimate
+    cov = np.diag(spread * (1.0 + 1.0 / k)) if k > 1 else f.cov
     return dataclasses.replace(f, estimate=f.estimate - bias, stderr=np.sqrt(np.diag(cov)), cov=cov, bias=bias)
 
 

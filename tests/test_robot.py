@@ -100,7 +100,10 @@ def test_the_bootstrap_subtracts_the_methods_own_bias(logs):
     raw, corrected = np.abs(f0.estimate - truth) / truth, np.abs(f.estimate - truth) / truth
     for i in (1, 3):  # m_p, viscous1
         assert corrected[i] < 0.5 * raw[i], (i, raw[i], corrected[i])
-    assert np.all(f.stderr > f0.stderr)  # the spread of the refits is added
+    # the plain interval misses m_p by more than 3 sigma (the calibration of the bootstrap's intervals is a
+    # statistic over seeds: python -m studies.experiments identify, docs/identify.md)
+    assert abs(f0.estimate[1] - truth[1]) > 3 * f0.stderr[1]
+    assert np.all(np.isfinite(f.stderr) & (f.stderr > 0))
 
 
 def test_the_command_writes_a_robot_that_params_reads_and_validates_on_a_held_out_log(logs, tmp_path, capsys):

@@ -17,7 +17,7 @@ PAPER = DeltaParams()
 TRUTH = PAPER.replace(I_ly=1.2 * PAPER.I_ly, m_load=0.3, viscous=0.05, coulomb=0.1)
 
 
-BOOTSTRAP = 6  # simulated logs per fit
+BOOTSTRAP = 10  # simulated logs per fit
 
 
 def simulated_log(seed: int, trajectory: str = "figure8", truth: DeltaParams = TRUTH, duration: float = 10.0) -> Log:
@@ -32,7 +32,7 @@ def simulated_log(seed: int, trajectory: str = "figure8", truth: DeltaParams = T
 
 def exp_identify(cfg: Config) -> tuple[str, pd.DataFrame, list[str]]:
     """identify: 20 noise seeds (quick: 2) of a 10-s figure-eight log of `TRUTH`, each fitted alone with
-    `--bootstrap 6` (quick: 2): per parameter the error against the truth (median and worst, %) and how often the
+    `--bootstrap 10` (quick: 2): per parameter the error against the truth (median and worst, %) and how often the
     printed 2-sigma interval covers the truth, with and without the bootstrap; then the fit of seed 1 on a
     held-out circle log (seed 1001): the torque residual against the truth's.
 
@@ -53,7 +53,7 @@ def exp_identify(cfg: Config) -> tuple[str, pd.DataFrame, list[str]]:
     k = 2 if cfg.quick else BOOTSTRAP
     truth = phys_of(TRUTH)
     loop = LogLoop("bsmc", None, get_scenario(4, "none", m_load=0.0), resolve_trajectory("figure8"), PAPER)
-    errs, covered, fits, raw_errs, raw_cov = [], [], [], [], []
+    errs, covered, fits, raw_errs, raw_cov, within1 = [], [], [], [], [], []
     for s in seeds:
         log = simulated_log(s)
         f0 = fit([log])
@@ -61,12 +61,14 @@ def exp_identify(cfg: Config) -> tuple[str, pd.DataFrame, list[str]]:
         fits.append(f)
         errs.append((f.estimate - truth) / truth)
         covered.append(np.abs(f.estimate - truth) <= 2 * f.stderr)
+        within1.append(np.abs(f.estimate - truth) <= f.stderr)
         raw_errs.append((f0.estimate - truth) / truth)
         raw_cov.append(np.abs(f0.estimate - truth) <= 2 * f0.stderr)
     errs, covered = np.array(errs), np.array(covered)
     table = pd.DataFrame({"parameter": NAMES, "truth": truth,
                           "median error [%]": 100 * np.median(errs, axis=0),
                           "worst |error| [%]": 100 * np.max(np.abs(errs), axis=0),
+                          "1-sigma covers [%]": 100 * np.mean(within1, axis=0),
                           "2-sigma covers [%]": 100 * np.mean(covered, axis=0),
                           "median 1-sigma [%]": 100 * np.median([f.stderr / truth for f in fits], axis=0),
                           "no bootstrap: worst [%]": 100 * np.max(np.abs(raw_errs), axis=0),
@@ -78,7 +80,8 @@ def exp_identify(cfg: Config) -> tuple[str, pd.DataFrame, list[str]]:
     notes = [f"with --bootstrap {k}: within 3 % in all {len(seeds)} seeds: {', '.join(within) or 'none'} "
              f"({len(within)} of 9)",
              f"2-sigma coverage over the {covered.size} seed and parameter pairs: {100 * covered.mean():.1f} % "
-             f"(without the bootstrap {100 * np.mean(raw_cov):.1f} %)",
+             f"(without the bootstrap {100 * np.mean(raw_cov):.1f} %); 1-sigma {100 * np.mean(within1):.1f} % (a "
+             "calibrated interval: 68 %)",
              f"held-out circle log: torque residual RMS of the fit {np.mean(r_fit):.4g} N m against the truth's "
              f"{np.mean(r_true):.4g} N m (ratio {np.mean(r_fit) / np.mean(r_true):.3f})"]
     return (f"identify: studies.identify on {len(seeds)} simulated 10-s figure-eight logs (BSMC default gains, "
