@@ -219,6 +219,9 @@ def read_table(text: str, source: str) -> np.ndarray:
     except StopIteration:
         raise PathError(f"trajectory: {source}: empty file, expected a header t,x,y,z and rows") from None
     names = [h.strip().lower() for h in header]
+    dup = sorted({c for c in TABLE_COLUMNS if names.count(c) > 1})
+    if dup:
+        raise PathError(f"trajectory: {source}: row 1: column {dup[0]} appears {names.count(dup[0])} times")
     missing = [c for c in TABLE_COLUMNS if c not in names]
     if missing:
         raise PathError(f"trajectory: {source}: missing column {', '.join(missing)} (the header has "
@@ -232,6 +235,8 @@ def read_table(text: str, source: str) -> np.ndarray:
             continue
         if blank is not None:
             raise PathError(f"trajectory: {source}: row {blank}: an empty row between rows")
+        if len(rec) > len(header):
+            raise PathError(f"trajectory: {source}: row {line}: {len(rec)} fields, the header has {len(header)}")
         vals = []
         for c, i in zip(TABLE_COLUMNS, idx):
             cell = rec[i].strip() if i < len(rec) else ""
@@ -243,7 +248,11 @@ def read_table(text: str, source: str) -> np.ndarray:
                 raise PathError(f"trajectory: {source}: row {line}: {c} = {cell!r} is not a finite number")
             vals.append(v)
         rows.append(vals)
-    return check_rows(rows, source, first_line=2)
+    arr = check_rows(rows, source, first_line=2)
+    if np.max(np.abs(arr[:, 1:])) > 10.0:  # no Delta robot reaches 10 m: the table is in mm
+        raise PathError(f"trajectory: {source}: positions up to {np.max(np.abs(arr[:, 1:])):g}: x, y, z are in m, "
+                        "not mm")
+    return arr
 
 
 def check_rows(rows: Any, source: str, first_line: int = 1) -> np.ndarray:
@@ -377,6 +386,8 @@ class PickCycle:
         object.__setattr__(self, "z", float(self.z))
         if self.across <= 0:
             raise PathError(f"across: expected a stroke > 0 m, got {self.across!r}")
+        if self.up <= 0:
+            raise PathError(f"up: expected a stroke > 0 m (the platform lifts off the pick point), got {self.up!r}")
         if self.up != self.down:  # the cycle goes up by `up` and down by `down` at each end: it must close
             raise PathError(f"down: expected the same stroke as up ({1e3 * self.up:g} mm) so that the cycle "
                             f"closes, got {1e3 * self.down:g} mm")

@@ -92,12 +92,14 @@ def run_cycle(controller: str, gains: Gains | None, cycle: PickCycle, scenario: 
     for q in requirements:
         if q.scenario in (None, scenario):
             limits[q.metric] = math.inf if q.bound is None else q.bound
-    failed = ""
+    fails = []
     for m in CHECKED:
         v = values[m]
-        if (m == "settle" and math.isnan(v)) or v > limits[m] + 1e-12:
-            failed = f"{m} {'never within the dwell' if math.isnan(v) else f'{v:.4g}'} > {limits[m]:.4g}"
-            break
+        if m == "settle" and math.isnan(v):
+            fails.append("not settled within the dwell")
+        elif v > limits[m] + 1e-12:
+            fails.append(f"{m} {v:.4g} > {limits[m]:.4g}")
+    failed = "; ".join(fails)
     return CycleRun(cycle.cycle_time, not failed, w["settle"], w["overshoot"], w["cart_peak"], peak, failed)
 
 
@@ -229,7 +231,7 @@ def main(argv: list[str] | None = None) -> int:
     label = Path(a.gains).name if a.gains else f"{a.controller} default gains"
     print(f"{a.controller} ({label}), scenario {a.scenario}, pick cycle {1e3 * base.up:g}/{1e3 * base.across:g}/"
           f"{1e3 * base.down:g} mm at z = {base.z:g} m, dwell {base.dwell:g} s, payload {m_load:g} kg, "
-          f"tau_max {tau_max:g} N m, {a.cycles} cycles each")
+          f"tau_max {tau_max:g} N m, {a.cycles} cycle{'s' if a.cycles > 1 else ''} each")
 
     def progress(r: CycleRun) -> None:
         print(f"  {r.cycle_time:.4f} s: {'feasible' if r.feasible else 'infeasible (' + r.failed + ')'}",

@@ -454,8 +454,9 @@ def main(argv: list[str] | None = None) -> int:
     g.add_argument("--gains", default=None, metavar="FILE.yaml", help="the gains that ran")
     g.add_argument("--trajectory", default="figure8", help="the reference of the --log files")
     g.add_argument("--validate-trajectory", default="circle", help="the reference of the --validate log")
-    g.add_argument("--scenario", type=parse_scenario, default=1,
-                   help="the scenario whose drive and sampling ran (its drive flags below replace its own)")
+    g.add_argument("--scenario", type=parse_scenario, default=None,
+                   help="the scenario whose drive and sampling ran (its drive flags below replace its own); needed "
+                        "by --bootstrap and --validate")
     g.add_argument("--disturbance", default="scenario", choices=("scenario",) + DISTURBANCE_KINDS,
                    help="the joint-torque disturbance that acted (scenario: the scenario's own)")
     add_drive_options(ap)
@@ -471,9 +472,13 @@ def main(argv: list[str] | None = None) -> int:
     held = read_log(a.validate, cols) if a.validate else None
     compare = DeltaParams.from_yaml(a.compare_params) if a.compare_params else None
     robot = DeltaRobot(prior)
-    if a.bootstrap < 0:
-        raise InputError(f"--bootstrap: expected K >= 0 simulated logs, got {a.bootstrap}")
-    loop = log_loop(a, prior)
+    if a.bootstrap < 0 or a.bootstrap == 1:
+        raise InputError(f"--bootstrap: expected K >= 2 simulated logs (a spread needs two), or 0, got {a.bootstrap}")
+    if (a.bootstrap or a.validate) and a.scenario is None:
+        raise InputError("--scenario: --bootstrap and --validate replay the loop that made the logs: give its "
+                         "scenario, and --controller, --gains, --trajectory, --disturbance and drive flags where "
+                         "they are not the defaults")
+    loop = log_loop(a, prior) if a.scenario is not None else None
     f = fit(logs, robot, a.cutoff, a.skip, a.coulomb_eps)
     if a.bootstrap:
         f = bootstrap(f, logs, prior, loop, a.bootstrap, robot, a.cutoff, a.skip, a.coulomb_eps)
@@ -488,7 +493,8 @@ def main(argv: list[str] | None = None) -> int:
           f"{prior.m2:g} kg): m1 against m_b in k_g, I_ly against m_b in m_a, mp against m_load and m_b in m_p")
     print(f"residual RMS per joint [N m]: {', '.join(f'{v:.4g}' for v in f.residual_rms)}")
     if f.bias is not None:
-        print(f"bootstrap ({a.bootstrap} simulated logs of the loop on the fitted robot): the fit's own bias, "
+        print(f"bootstrap ({a.bootstrap} simulated logs of {a.controller} on {a.trajectory} in scenario {a.scenario}, "
+              f"disturbance {a.disturbance}, on the fitted robot): the fit's own bias, "
               "subtracted, in % of each estimate: " + ", ".join(f"{n} {100 * b / e:+.3g}" for n, b, e in
                                                                zip(NAMES, f.bias, f.estimate)))
     else:

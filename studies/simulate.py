@@ -16,6 +16,7 @@ from controllers.results import SimResult, shown_metrics
 from model import DeltaParams, DeltaRobot
 from model.dae import FORMULATIONS
 from model.errors import InputError, check_horizon
+from model.motion import PickCycle
 from model.params import write_text_atomic
 from model.scenarios import get_scenario
 from model.trajectories import DEFAULT_TRAJECTORY, check_path, make_reference, trajectory_config
@@ -34,7 +35,7 @@ from tuning.cli import (
 from tuning.gains_io import GainsFile, GainsFileError, load_gains
 from tuning.objective import Objective
 from tuning.paths import check_output_file
-from tuning.requirements import Requirement, RequirementError, parse_requirement
+from tuning.requirements import PICK_ONLY, Requirement, RequirementError, parse_requirement
 from tuning.tables import format_table
 from tuning.verdict import verdict_rows, verdict_table
 
@@ -163,6 +164,10 @@ def main(argv: list[str] | None = None) -> int:
     a.controller = a.controller or "bsmc"
     replay_path(a, gf, a.gains)
     rp = replay_conditions(a, gf)
+    for r in rp.requirements:
+        if r.metric in PICK_ONLY and r.bound is not None and not isinstance(a.trajectory, PickCycle):
+            raise InputError(f"--require: {r} needs a place point: the pick cycle (--trajectory pick), not "
+                             f"{a.trajectory}")
     plant = DeltaParams.from_yaml(a.plant) if a.plant else None
     if gf is not None:
         note = tuned_conditions_differ(gf.tuned, a, rp.overrides)
@@ -176,6 +181,13 @@ def main(argv: list[str] | None = None) -> int:
     )
     print(f"{a.controller}, scenario {a.scenario}, start {a.start}, {a.trajectory}, {a.duration:g} s")
     print(format_metrics(res.metrics()))
+    if isinstance(a.trajectory, PickCycle):
+        m = res.motion()
+        w = m.worst()
+        settle = "never within the dwell" if math.isnan(w["settle"]) else f"{1e3 * w['settle']:.1f} ms"
+        print(f"pick cycle, {len(m.place)} complete cycle(s), the worst: " + (
+            "none complete" if not len(m.place) else
+            f"settle {settle}, overshoot {1e3 * w['overshoot']:.4g} mm, cart_peak {1e3 * w['cart_peak']:.4g} mm"))
     print(f"solver: {res.meta['formulation']}, {res.message}"
           + (f", {res.nsteps} steps, {res.nfev} right-hand-side evaluations" if res.nsteps is not None else "")
           + f", {len(res.warnings)} solver warnings" + (f" (first: {res.warnings[0]})" if res.warnings else ""))

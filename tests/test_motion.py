@@ -87,6 +87,8 @@ def test_the_pick_cycle_is_rest_to_rest_with_the_stated_strokes_and_period():
     assert np.trapezoid(profile_np(u, 1), u) == pytest.approx(1.0, abs=1e-9)
     with pytest.raises(ValueError, match="closes"):
         PickCycle(up=0.025, down=0.010)
+    with pytest.raises(ValueError, match="up: expected a stroke > 0"):
+        PickCycle(up=0.0, down=0.0)
 
 
 def test_motion_metrics_of_a_known_response():
@@ -120,6 +122,15 @@ def test_motion_requirements_parse_and_are_refused_per_joint_or_off_the_pick_cyc
     with pytest.raises(ProblemError, match="pick cycle"):
         Problem(scenarios=(2,), requirements=("settle<=0.03",))
     assert Problem(scenarios=(2,), requirements=("cart_peak<=1mm",)).requirements[0].metric == "cart_peak"
+    with pytest.raises(ProblemError, match="no complete pick cycle") as exc:
+        Problem(scenarios=(3,), trajectory=PickCycle(cycle_time=2.0), duration=1.05, requirements=("settle<=0.05",))
+    assert exc.value.field == "duration"
+
+
+def test_simulate_refuses_settle_off_the_pick_cycle(capsys):
+    assert run_cli(sim_cmd.main, ["--scenario", "3", "--duration", "2", "--require", "settle<=0.05"]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "pick cycle" in err
 
 
 def test_a_study_records_the_path_itself_and_names_it_by_its_content(tmp_path):
@@ -142,6 +153,9 @@ BAD = {  # case -> (file text, what the line must name)
     "not a number": ("t,x,y,z\n0,0,0,-0.7\n1,abc,0,-0.7\n", "row 3"),
     "t not increasing": ("t,x,y,z\n0,0,0,-0.7\n1,0.1,0,-0.7\n1,0.05,0,-0.7\n", "row 4"),
     "an empty row between rows": ("t,x,y,z\n0,0,0,-0.7\n\n1,0.1,0,-0.7\n\n", "row 3"),
+    "a column twice": ("t,x,y,z,x\n0,0,0,-0.7,1\n1,0.1,0,-0.7,2\n", "column x appears 2 times"),
+    "a field past the header": ("t,x,y,z\n0,0,0,-0.7\n1,0.1,0,-0.7,5\n", "row 3: 5 fields"),
+    "millimetres": ("t,x,y,z\n0,0,0,-700\n1,100,0,-700\n", "in m, not mm"),
     "t not from 0": ("t,x,y,z\n0.5,0,0,-0.7\n1,0.1,0,-0.7\n", "row 2"),
     "too few rows": ("t,x,y,z\n0,0,0,-0.7\n", "1 row(s)"),
     "unreachable row": ("t,x,y,z\n0,0,0,-0.2\n1,0,0,-0.7\n", "row 2 (t = 0.0000 s)"),

@@ -139,6 +139,16 @@ BAD = {  # case -> (CSV text, what the line must name)
 }
 
 
+@pytest.mark.parametrize("argv, named", [(["--bootstrap", "1", "--scenario", "4"], "K >= 2"),
+                                         (["--bootstrap", "3"], "--scenario")])
+def test_a_bootstrap_needs_two_logs_and_the_loop_that_ran(tmp_path, capsys, argv, named):
+    (tmp_path / "log.csv").write_text(BAD["no excitation"][0])
+    rc = run_cli(identify.main, ["--log", str(tmp_path / "log.csv"), "--out", str(tmp_path / "r.yaml"), *argv])
+    err = capsys.readouterr().err
+    assert rc == 2 and len(err.strip().splitlines()) == 1 and named in err, err
+    assert not (tmp_path / "r.yaml").exists()
+
+
 @pytest.mark.parametrize("case", list(BAD))
 def test_a_bad_log_exits_2_with_one_line_and_writes_nothing(tmp_path, monkeypatch, capsys, case):
     text, named = BAD[case]

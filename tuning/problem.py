@@ -45,7 +45,7 @@ from model.trajectories import (
 
 from .cli import REQUIREMENTS_GROUP
 from .objective import COSTS, Objective
-from .requirements import PICK_ONLY, REQUIREMENT_RULES, Requirement, check_scenarios, parse_requirement
+from .requirements import MOTION, PICK_ONLY, REQUIREMENT_RULES, Requirement, check_scenarios, parse_requirement
 
 
 class ProblemError(InputError):
@@ -338,6 +338,11 @@ class Problem:
             check_scenarios(list(reqs), scen)
         except InputError as exc:
             raise ProblemError("requirements", str(exc)) from None
+        if isinstance(traj, PickCycle) and any(r.metric in MOTION and r.bound is not None for r in reqs) \
+                and not traj.place_arrivals(self.duration):
+            raise ProblemError("duration", f"{self.duration:g} s holds no complete pick cycle (the first dwell at the "
+                                           f"place point ends at {traj.place_arrivals(1e9)[0] + traj.dwell:.4g} s): "
+                                           "a motion requirement would not be checked")
         for r in reqs:
             if r.metric in PICK_ONLY and r.bound is not None and not isinstance(traj, PickCycle):
                 raise ProblemError("requirements", f"{r} needs a place point: the pick cycle (trajectory 'pick'), "

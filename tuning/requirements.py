@@ -69,7 +69,8 @@ _SYNTAX = re.compile(
     r"^\s*(?:s(?P<scenario>\d+):)?(?P<metric>[a-z]+(?:_[a-z]+)*)(?:_(?P<joint>\d+))?\s*"
     r"(?:(?P<op><=)\s*(?P<value>[-+0-9.eE]+|inf)\s*(?P<unit>[a-zA-Z/ ]*)|=\s*(?P<off>off))\s*$"
 )
-EXAMPLE = "e.g. 'rms<=0.2mrad', 'conv<=0.3', 's2:conv_1<=0.15s', 'peak<=30', rms=off (quoted in a shell)"
+EXAMPLE = ("e.g. 'rms<=0.2mrad', 'conv<=0.3', 's2:conv_1<=0.15s', 'peak<=30', rms=off; on a pick cycle "
+           "'settle<=30ms', 'overshoot<=0.05mm', 'cart_peak<=0.5mm' (quoted in a shell)")
 
 
 class RequirementError(InputError):

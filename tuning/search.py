@@ -18,6 +18,7 @@ same job with the export, for the other commands that tune (`studies.fair`, `see
 from __future__ import annotations
 
 import contextlib
+import math
 import signal
 import sys
 import warnings
@@ -216,7 +217,7 @@ def report(res: SearchResult) -> None:
         seen = [r for r in (res.verdict or []) if r["verdict"] == "violated"]
         if seen:
             what = "; ".join(f"{r['metric']}{_of_joint(r)} in scenario {r['scenario']}: "
-                             f"{r[f'trial {t.number}']:.4g} > {r['bound']:.4g} {r['unit']}" for r in seen[:4])
+                             f"{_value(r[f'trial {t.number}'])} > {r['bound']:.4g} {r['unit']}" for r in seen[:4])
         else:
             what = violations_text(named) + " (the tuner's own check, with its margin)"
         print(f"no trial meets the requirements. The least violating is trial {t.number}: {what}.")
@@ -234,6 +235,10 @@ def report(res: SearchResult) -> None:
     url = res.config.storage
     print("open the study in Optuna's own clients: " + "; ".join(client_commands(url, study.study_name))
           + (" " + PASSWORD_HINT if has_password(url) else ""))
+
+
+def _value(v: float) -> str:
+    return "never" if isinstance(v, float) and math.isnan(v) else f"{v:.4g}"  # conv, settle: NaN is never
 
 
 def _of_joint(row: dict) -> str:

@@ -43,6 +43,8 @@ def motion_rows(run, base, scenario: int, reqs: list, label: str = "best") -> li
     bnd = bounds(BaselineMetrics((0, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0)), scenario, reqs, None, None)
     mg, mb = run.motion().worst(), base.motion().worst()
     pick = isinstance(run.meta.get("trajectory"), PickCycle)
+    if pick and not len(run.motion().place):
+        return []  # no complete cycle: nothing to read (a tuning Problem refuses a motion requirement then)
     rows = []
     for metric in MOTION:
         lim = float(bnd[metric][0])
