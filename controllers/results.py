@@ -364,7 +364,7 @@ def motion_metrics(t: np.ndarray, p: np.ndarray, p_ref: np.ndarray, path, band: 
     eps = 1e-9
     arrivals = [offset + a for a in path.place_arrivals(float(t[-1]) - offset + eps)]
     lead = offset + path.lead_in.duration
-    down = np.asarray(path.moves()[2].delta)
+    down = np.asarray(path.arrival.delta)
     direction = down / max(float(np.linalg.norm(down)), 1e-300)  # past the place point: further along the move
     place, settle, over, peak = [], [], [], []
     for k, ta in enumerate(arrivals):

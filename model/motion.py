@@ -386,8 +386,6 @@ class PickCycle:
         object.__setattr__(self, "z", float(self.z))
         if self.across <= 0:
             raise PathError(f"across: expected a stroke > 0 m, got {self.across!r}")
-        if self.up <= 0:
-            raise PathError(f"up: expected a stroke > 0 m (the platform lifts off the pick point), got {self.up!r}")
         if self.up != self.down:  # the cycle goes up by `up` and down by `down` at each end: it must close
             raise PathError(f"down: expected the same stroke as up ({1e3 * self.up:g} mm) so that the cycle "
                             f"closes, got {1e3 * self.down:g} mm")
@@ -448,15 +446,22 @@ class PickCycle:
                 t += self.dwell
                 continue
             name, d = step
+            if not np.linalg.norm(d) > 0:
+                continue  # a stroke of zero (no lift): no move
             T = k * math.sqrt(np.linalg.norm(d))
             out.append(Move(name, t, T, tuple(float(x) for x in p), tuple(float(x) for x in d)))
             p = p + np.asarray(d, float)
             t += T
         return out
 
+    @property
+    def arrival(self) -> Move:
+        """The move that arrives at the place point (down at place; across where there is no lift)."""
+        return [m for m in self.moves() if m.name in ("across", "down at place")][-1]
+
     def place_arrivals(self, duration: float) -> list[float]:
         """s: the ends of the moves down at the place point whose dwell ends within [0, duration]."""
-        down = self.moves()[2]
+        down = self.arrival
         first = down.t0 + down.duration
         n = int(math.floor((duration - first - self.dwell) / self.cycle_time + 1e-9)) + 1
         return [first + i * self.cycle_time for i in range(max(n, 0))]

@@ -19,17 +19,16 @@ must supply,
 
 from __future__ import annotations
 
-import contextlib
 import functools
-import logging
 import math
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 
 import numpy as np
 
 from model.motion import PickCycle, profile_np
 from model.params import DeltaParams
 from model.robot import DeltaRobot
+from tuning.storage import held_at_warning  # toppra logs at INFO and DEBUG
 
 RATE = 1000.0  # Hz: profile_bound samples every move at least this finely in time
 PROFILE_INTERVALS = 2048  # per move, a multiple of 8, so the profile's breaks (multiples of 1/8) are samples
@@ -119,18 +118,6 @@ def inverse_dynamics(robot: DeltaRobot, m_load: float = 0.0, viscous: float = 0.
 
 
 # ---------------------------------------------------------------------- TOPP-RA
-@contextlib.contextmanager
-def _quiet_toppra() -> Iterator[None]:
-    """Hold the `toppra` logger at WARNING (it logs at INFO and DEBUG) and put its level back after."""
-    log = logging.getLogger("toppra")
-    level = log.level
-    log.setLevel(logging.WARNING)
-    try:
-        yield
-    finally:
-        log.setLevel(level)
-
-
 def _path_torque(inv_dyn: InverseDynamics, tau_max: float, coulomb: float, viscous: float = 0.0,
                  x_cap: np.ndarray | None = None, sd_tan: np.ndarray | None = None) -> object:
     """The joint torque limit as a `toppra.constraint.JointTorqueConstraint` (interpolation discretization),
@@ -353,7 +340,7 @@ def toppra_bound(cycle: PickCycle, params: DeltaParams | None = None, tau_max: f
     """
     robot = _robot(params)
     total = 2.0 * cycle.dwell
-    with _quiet_toppra():
+    with held_at_warning("toppra"):
         for m in cycle.moves():
             delta = np.asarray(m.delta, float)
             if np.linalg.norm(delta) > 0.0:

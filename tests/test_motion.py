@@ -87,8 +87,9 @@ def test_the_pick_cycle_is_rest_to_rest_with_the_stated_strokes_and_period():
     assert np.trapezoid(profile_np(u, 1), u) == pytest.approx(1.0, abs=1e-9)
     with pytest.raises(ValueError, match="closes"):
         PickCycle(up=0.025, down=0.010)
-    with pytest.raises(ValueError, match="up: expected a stroke > 0"):
-        PickCycle(up=0.0, down=0.0)
+    flat = PickCycle(up=0.0, down=0.0)  # no lift: across and back only, rest to rest
+    assert [m.name for m in flat.moves()] == ["across", "back"]
+    assert np.all(np.isfinite(flat.sample(np.linspace(0, 3, 3001))))
 
 
 def test_motion_metrics_of_a_known_response():
