@@ -340,9 +340,10 @@ class Problem:
             raise ProblemError("requirements", str(exc)) from None
         if isinstance(traj, PickCycle) and any(r.metric in MOTION and r.bound is not None for r in reqs) \
                 and not traj.place_arrivals(self.duration):
+            ends = traj.arrival.t0 + traj.arrival.duration + traj.dwell  # s, the first dwell at the place point
             raise ProblemError("duration", f"{self.duration:g} s holds no complete pick cycle (the first dwell at the "
-                                           f"place point ends at {traj.place_arrivals(1e9)[0] + traj.dwell:.4g} s): "
-                                           "a motion requirement would not be checked")
+                                           f"place point ends at {ends:.4g} s): a motion requirement would not be "
+                                           "checked")
         for r in reqs:
             if r.metric in PICK_ONLY and r.bound is not None and not isinstance(traj, PickCycle):
                 raise ProblemError("requirements", f"{r} needs a place point: the pick cycle (trajectory 'pick'), "
