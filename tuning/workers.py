@@ -214,13 +214,14 @@ def reap_stale(study: optuna.Study, storage: BaseStorage, grace: float, run_id: 
 
 
 def unlabelled(study: optuna.Study, storage: BaseStorage) -> set[int]:
-    """The RUNNING trials that do not say whose they are (no `pid`, no `run_id`): taken by a process that died
-    before its labels, which follow the take within milliseconds. None on an RDB storage, where a trial of an
-    earlier version of the tool has no labels either and beats through Optuna's own heartbeat table (left to
-    reap_stale, as there)."""
+    """The RUNNING trials that do not say which process runs them (no `pid`): taken by a process that died before
+    its labels, which follow the take within milliseconds, one write each (a kill between the `run_id` and the
+    `pid` leaves the first alone: the soak's baseline round). None on an RDB storage, where a trial of an earlier
+    version of the tool has no labels either and beats through Optuna's own heartbeat table (left to reap_stale,
+    as there)."""
     rdb = isinstance(storage, RDBStorage)
     return {t.number for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,))
-            if "pid" not in t.user_attrs and "run_id" not in t.user_attrs and not rdb}
+            if "pid" not in t.user_attrs and not rdb}
 
 
 def reap_unlabelled(study: optuna.Study, storage: BaseStorage, seen: set[int]) -> int:
