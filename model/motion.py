@@ -13,6 +13,7 @@ which the joint references follow by the inverse kinematics and AD (model/trajec
 from __future__ import annotations
 
 import csv
+import dataclasses
 import hashlib
 import io
 import math
@@ -99,9 +100,8 @@ def _piecewise_poly(t: ca.SX, knots: np.ndarray, coef: np.ndarray) -> ca.SX:
     """sum_j c_j(t) (t - t_k(t))^j with the segment's coefficients selected by steps at the inner knots.
 
     Steps have zero derivative, so AD in t sees only the local polynomial. coef: (n-1, 6, k)."""
-    c = [ca.DM(coef[0, j]) for j in range(coef.shape[1])]
+    c = [ca.SX(ca.DM(coef[0, j])) for j in range(coef.shape[1])]
     start = ca.SX(float(knots[0]))
-    c = [ca.SX(cj) for cj in c]
     for i in range(1, len(knots) - 1):
         step = t >= float(knots[i])
         start = start + step * float(knots[i] - knots[i - 1])
@@ -408,8 +408,6 @@ class PickCycle:
         return self.name
 
     def replace(self, **kw: Any) -> PickCycle:
-        import dataclasses
-
         return dataclasses.replace(self, **kw)
 
     @property

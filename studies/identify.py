@@ -237,15 +237,14 @@ def phys_of(params: DeltaParams) -> np.ndarray:
 @dataclass
 class Fit:
     """The estimate (9,), its standard errors (9,) and covariance, the residual RMS per joint (N m), the
-    singular values of the scaled regressor, and the unidentified directions (rows of unit vectors in the
-    parameter space, empty when all nine are identified)."""
+    singular values of the scaled regressor (a rank-deficient one is refused: `fit` names its directions) and
+    the samples fitted."""
 
     estimate: np.ndarray
     stderr: np.ndarray
     cov: np.ndarray
     residual_rms: np.ndarray
     singular: np.ndarray
-    unidentified: np.ndarray
     samples: int
     bias: np.ndarray | None = None  # subtracted by `bootstrap` (None: not bootstrapped)
 
@@ -340,7 +339,7 @@ def _wls(X: np.ndarray, y: np.ndarray, mask: np.ndarray, sizes: list[int], lags:
     cov = cov_s / np.outer(scale, scale)
     res = y - X @ est
     rms = np.array([math.sqrt(np.mean(res[j::3][mask[j::3]] ** 2)) for j in range(3)])
-    return Fit(est, np.sqrt(np.diag(cov)), cov, rms, sv, np.zeros((0, 9)), len(y) // 3)
+    return Fit(est, np.sqrt(np.diag(cov)), cov, rms, sv, len(y) // 3)
 
 
 def torque_residual(log: Log, theta9: np.ndarray, robot: DeltaRobot | None = None, cutoff: float = CUTOFF,
