@@ -26,6 +26,7 @@ import numpy as np
 from model import DeltaParams, DeltaRobot
 from model.dae import IntegratorOptions, compiled, make_formulation, make_integrator
 from model.errors import InputError, check_horizon
+from model.interrupt import interruptible
 from model.scenarios import LoopSettings, Scenario, get_scenario
 from model.trajectories import Reference
 
@@ -291,7 +292,13 @@ class ClosedLoop:
         """One closed-loop run. dt=None: costs only (CostResult); else dense output on 0:dt:duration.
         tau_limit (N m) feeds the excess quadrature; offset (3,) rad is added to the start pose.
         track (with dt=None): also the convergence time (within `band` rad) and the RMS after 1 s, read
-        from the joint states on the integrator's own 1 ms output grid, with no dense output."""
+        from the joint states on the integrator's own 1 ms output grid, with no dense output.
+
+        A Ctrl-C (KeyboardInterrupt) during the run is raised when it ends, never taken for a failed
+        integration (model/interrupt.py)."""
+        return interruptible(self._run, gains, scenario, start, duration, dt, tau_limit, offset, track, band)
+
+    def _run(self, gains, scenario, start, duration, dt, tau_limit, offset, track, band) -> SimResult | CostResult:
         gains = gains if gains is not None else self.gains_cls()
         if not isinstance(scenario, Scenario):
             scenario = get_scenario(scenario)

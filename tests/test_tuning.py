@@ -287,7 +287,7 @@ def test_a_second_ctrl_c_aborts_the_running_trial_inside_a_draw(tmp_path, monkey
     trial 0 (8 draws, the baseline) is marked FAIL having completed 5 draws. --jobs 2: trials 0 and 1 run at once
     (in the two helpers, or here one after the other where there is no fork), both are aborted and marked FAIL.
     Nothing runs after the abort, nothing is exported, exit 1."""
-    from tuning.batch import ABORTED, can_fork
+    from tuning.batch import IN_HELPER, can_fork
 
     url = journal(tmp_path)
     signal_at_draws(monkeypatch, {3: signal.SIGINT, 6: signal.SIGINT})
@@ -298,9 +298,11 @@ def test_a_second_ctrl_c_aborts_the_running_trial_inside_a_draw(tmp_path, monkey
     ts = trials_of(url, "abort")
     assert [t.state for t in ts] == [TrialState.FAIL] * jobs  # nothing ran after the abort
     if jobs == 2 and can_fork():
-        assert [t.user_attrs["fail_reason"] for t in ts] == [ABORTED] * 2
+        assert [t.user_attrs["fail_reason"] for t in ts] == [f"aborted by a second Ctrl-C (SIGINT): {IN_HELPER}"] * 2
     else:  # this process ran it: inside a draw, not after
         assert ts[0].user_attrs["draws"] == 8 and ts[0].user_attrs["draws_completed"] == 5
+        assert ts[0].user_attrs["fail_reason"] == "aborted by a second Ctrl-C (SIGINT)"
+    assert f"aborted: trial{'s 0, 1' if jobs == 2 else ' 0'} marked FAIL (aborted by a second Ctrl-C" in err, err
     assert not (tmp_path / "a.yaml").exists()  # no complete trial: nothing to export
 
 

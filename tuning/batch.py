@@ -34,6 +34,7 @@ from optuna.storages import BaseStorage
 from optuna.trial import TrialState
 
 from controllers import Gains
+from model.interrupt import caused_by_interrupt
 
 from .objective import Objective, TrialFailed
 from .space import distributions, suggest
@@ -51,7 +52,7 @@ from .workers import (
     trial_labels,
 )
 
-ABORTED = "aborted (a second Ctrl-C or SIGTERM): it was handed to a helper process"
+IN_HELPER = "it was running in a helper process"  # after the stop's reason, of a trial a helper had
 HELPER_DIED = "its helper process exited before finishing it"
 
 
@@ -238,7 +239,7 @@ def run_batches(study: optuna.Study, storage: BaseStorage, spec: RunSpec, claim:
                         h.close(kill=True)
                         if h in live:
                             live.remove(h)
-                    abort = isinstance(exc, KeyboardInterrupt)
+                    abort = caused_by_interrupt(exc)
                     for i, t in enumerate(trials):
                         if outcomes[i] is not None:
                             continue
@@ -246,12 +247,14 @@ def run_batches(study: optuna.Study, storage: BaseStorage, spec: RunSpec, claim:
                             with contextlib.suppress(Exception):
                                 t.set_user_attr("draws_completed", obj.draws_completed)
                                 t.set_user_attr("draws", obj.n_draws)
-                        why = (ABORTED if i in away else "aborted (a second Ctrl-C or SIGTERM)") if abort else \
-                            f"{type(exc).__name__}: {exc}"
+                        why = (f"{stop.trial_reason()}: {IN_HELPER}" if i in away else stop.trial_reason()) \
+                            if abort else f"{type(exc).__name__}: {exc}"
                         outcomes[i] = ("aborted", why)
                     for t, outcome in zip(trials, outcomes, strict=True):
                         with contextlib.suppress(Exception):  # the error, not a second one, goes on
                             finish(t, outcome)
+                    if abort and not isinstance(exc, KeyboardInterrupt):
+                        raise KeyboardInterrupt from exc
                     raise
             for i, (kind, what) in enumerate(outcomes):
                 if kind == "error":  # a bug in a helper: its trial fails with it, and the command stops on it
@@ -272,5 +275,7 @@ def run_batches(study: optuna.Study, storage: BaseStorage, spec: RunSpec, claim:
                 k = claim_batch()
                 drawn = [None] * k
     except KeyboardInterrupt:
-        return True
+        if stop.aborted:  # the stop's own abort: the run ends here, as asked
+            return True
+        raise  # an interrupt without a request: the caller's (tuning.job.execute)
     return stop.requested

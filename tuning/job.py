@@ -59,6 +59,7 @@ from .study import (
 from .verdict import plain, verdict_rows, verdict_table
 from .workers import (
     RunSpec,
+    fail_running,
     open_study,
     reap_stale,
     reap_unlabelled,
@@ -364,6 +365,15 @@ class TuningResult:
     refine_budget: float | None = None
     storage_label: str = "in memory"  # the storage as shown (tuning.storage.display_url: no password)
     objective: Objective | None = field(default=None, repr=False)  # the one that scored this run's trials
+    run_id: str = ""  # the `run_id` user attribute of this run's trials
+    planned_total: int | None = None  # trials the study was to hold at the end of this run (`total=` finishes it)
+
+    @property
+    def stopped_trials(self) -> list[optuna.trial.FrozenTrial]:
+        """This run's trials that a stop or an interrupt ended FAIL (their `fail_reason` says which)."""
+        return [t for t in self.study.get_trials(deepcopy=False, states=(TrialState.FAIL,))
+                if t.user_attrs.get("run_id") == self.run_id
+                and str(t.user_attrs.get("fail_reason", "")).startswith(("aborted", "interrupted"))]
 
     @property
     def replay_disagrees(self) -> bool:
@@ -440,6 +450,7 @@ def execute(cfg: SearchConfig, stop: GracefulStop, log: Callable[[str], None], c
     held = study.get_trials(deepcopy=False)
     waiting = sum(t.state == TrialState.WAITING for t in held)
     n_run = cfg.trials if cfg.total is None else max(0, cfg.total - len(held) + waiting)
+    planned = len(held) - waiting + n_run
     spec = RunSpec(cfg.storage, name, obj, cfg.sampler_name, cfg.seed, n_existing, cfg.problem.multi_objective,
                    run_id=uuid.uuid4().hex[:12], heartbeat=cfg.heartbeat, grace=cfg.grace,
                    n_params=3 * len(SPACES[cfg.controller]))
@@ -497,6 +508,13 @@ def execute(cfg: SearchConfig, stop: GracefulStop, log: Callable[[str], None], c
         used[0] += 1
         return True
 
+    cut = False  # a KeyboardInterrupt without a stop request ended the trials
+
+    def outcome(best, closest, rows, interrupted, aborted, refine_wall, budget) -> TuningResult:
+        return TuningResult(problem, study, best, closest, rows, interrupted, aborted, wall, n_run, refine_wall,
+                            budget, display_url(cfg.storage) if shared else "in memory", obj,  # no password
+                            run_id=spec.run_id, planned_total=planned)
+
     try:  # the bar is closed whatever happens: an error's line must not land on the bar's
         interrupted = False
         if n_run and cfg.workers > 1:
@@ -513,12 +531,23 @@ def execute(cfg: SearchConfig, stop: GracefulStop, log: Callable[[str], None], c
         if shared:
             reap_stale(study, storage, spec.grace, run_id=spec.run_id)
             reap_unlabelled(study, storage, orphans)
+    except KeyboardInterrupt:
+        cut = not stop.aborted
+        if not cut:
+            raise
     finally:
         for h in helpers:
-            h.close(kill=stop.aborted)
+            h.close(kill=stop.aborted or cut)
         if bar is not None:
             bar.close()
     wall = time.perf_counter() - t0
+    if cut:  # as Optuna's optimize: the study consistent (no trial of this run RUNNING), then the interrupt goes on
+        fail_running(study, storage, spec, stop.trial_reason())
+        best = best_trial(study, cfg.problem.multi_objective)
+        if shared:
+            record_best(study, best)
+        raise Interrupted(outcome(best, None if best is not None else least_violating(study), None, True, False,
+                                  0.0, None)) from None
     interrupted = interrupted or stop.requested
     # after the search, before the best is chosen, so that the export picks a better refined trial
     refine_wall, budget = 0.0, None
@@ -541,14 +570,27 @@ def execute(cfg: SearchConfig, stop: GracefulStop, log: Callable[[str], None], c
             with stop.simulating():  # a Ctrl-C here skips the table
                 rows = verdict_rows(obj, gains, f"trial {chosen.number}")
         except KeyboardInterrupt:
+            if not stop.aborted:  # no stop request (a kernel's interrupt): raised again, as in the trials
+                raise Interrupted(outcome(best, closest, None, True, False, refine_wall, budget)) from None
             log("verdict table skipped (interrupted)")
             interrupted = True
         except SimulationError as exc:
             log(f"verdict table skipped: the replay failed ({exc})")
     if best is not None and replay_violates(rows):
         closest = best  # feasible in the tuner, not in the replay: the closest there is
-    return TuningResult(problem, study, best, closest, rows, interrupted, stop.aborted, wall, n_run, refine_wall,
-                        budget, display_url(cfg.storage) if shared else "in memory", obj)  # no password
+    return outcome(best, closest, rows, interrupted, stop.aborted, refine_wall, budget)
+
+
+class Interrupted(KeyboardInterrupt):
+    """The KeyboardInterrupt that stopped `tune` (a notebook kernel's interrupt, a Ctrl-C without a handler): raised
+    again, as Optuna's optimize does, once the study is consistent (the interrupted trial FAIL, its reason saying
+    so, and no trial of the run RUNNING). `result` is what the run found up to then: a TuningResult with
+    `interrupted` True and no verdict replay."""
+
+    def __init__(self, result: TuningResult) -> None:
+        super().__init__(f"tune interrupted after {result.study.study_name!r} held {len(result.study.trials)} "
+                         "trials; its result is this exception's `result`")
+        self.result = result
 
 
 TUNE_TERMS = {"trials": "n_trials", "study": "study_name", "summary": "verdict"}  # SearchConfig -> tune's names

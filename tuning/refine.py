@@ -44,6 +44,7 @@ from controllers.closed_loop import TRACK_DT, ClosedLoop
 from controllers.results import QUAD_NAMES, SETTLE_AFTER
 from model.dae import IntegratorOptions, in_scratch
 from model.errors import InputError
+from model.interrupt import interruptible
 from model.scenarios import get_scenario
 
 from .objective import Objective
@@ -412,7 +413,9 @@ def solve(problem: SmoothProblem, x_start: np.ndarray, stop=None, max_iter: int 
     solver = ca.nlpsol("refine", "ipopt", {"x": x, "f": problem.cost(y) / f0, "g": g}, opts)
     lower, upper = np.fmax(problem.lower, x_start - TRUST), np.fmin(problem.upper, x_start + TRUST)
     ub = np.array([r.upper for r in problem.rows])
-    sol = solver(x0=x_start, lbx=lower, ubx=upper, lbg=-np.inf, ubg=ub)
+    # off the main thread, where CasADi cannot take a Ctrl-C for a failed callback; one cuts the solve short
+    sol = interruptible(solver, x0=x_start, lbx=lower, ubx=upper, lbg=-np.inf, ubg=ub,
+                        cancel=lambda: setattr(model, "until", -math.inf))
     stats = solver.stats()
     model.until = math.inf  # scoring the points below may take one more run
     status = str(stats.get("return_status", "?"))

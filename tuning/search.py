@@ -189,8 +189,14 @@ def config_from_args(a, problem_cls: type[Problem] = Problem, **run) -> SearchCo
 def report(res: SearchResult) -> None:
     """Counts, Pareto front, the verdict table and where the gains went."""
     obj, study = res.objective, res.study
+    stopped = res.tuning.stopped_trials if res.tuning is not None else []
     if res.aborted:
-        print("aborted: the running trial was marked FAIL", file=sys.stderr)
+        if stopped:
+            nums = ", ".join(str(t.number) for t in stopped)
+            print(f"aborted: trial{'s' if len(stopped) > 1 else ''} {nums} marked FAIL "
+                  f"({stopped[0].user_attrs['fail_reason']})", file=sys.stderr)
+        else:
+            print("aborted: no trial was running, none was marked FAIL", file=sys.stderr)
     elif res.interrupted:
         print("stopped on request after the running trial", file=sys.stderr)
     c = counts(study)
@@ -198,6 +204,13 @@ def report(res: SearchResult) -> None:
           f"({len(study.trials)} in the study; this run {res.wall:.1f} s"
           + (f", --refine {res.refine_wall:.1f} s of {res.refine_budget:.1f} s" if res.refine_budget is not None
              else "") + ")")
+    planned = res.tuning.planned_total if res.tuning is not None else None
+    if res.interrupted and planned is not None and len(study.trials) < planned:
+        if res.config is not None and res.config.total is not None:
+            print(f"the same command finishes the planned {planned} trials", file=sys.stderr)
+        else:
+            print(f"to finish the planned {planned} trials, run the same command with --total {planned} instead "
+                  f"of --trials (a plain rerun runs {res.n_run} more)", file=sys.stderr)
     if res.exported is None:
         print("no complete trial yet: nothing exported")
         return

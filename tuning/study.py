@@ -6,7 +6,7 @@ import contextlib
 import signal
 import sys
 import threading
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import optuna
@@ -155,6 +155,7 @@ class GracefulStop:
     in_simulation: bool = False
     restore: bool = True  # False for a CLI: a late signal then only sets a flag while the process ends
     quiet: bool = False  # worker processes: the command itself says it once (Ctrl-C reaches the whole group)
+    causes: list[str] = field(default_factory=list)  # what requested, in order (abort_reason)
 
     @contextlib.contextmanager
     def simulating(self):
@@ -187,9 +188,11 @@ class GracefulStop:
             for sig, h in self._old.items():
                 signal.signal(sig, h)
 
-    def request(self) -> None:
+    def request(self, cause: str = "stop.request()") -> None:
         """What a Ctrl-C does: the first stops after the running trial, the second aborts it (raised only inside a
-        simulation of this thread). A caller with its own signal handling, or a GUI's stop button, calls this."""
+        simulation of this thread). A caller with its own signal handling, or a GUI's stop button, calls this;
+        `cause` names the request in the aborted trial's reason (`abort_reason`)."""
+        self.causes.append(cause)
         if self.requested:
             self.aborted = True
             if self.in_simulation and getattr(self, "_sim_thread", None) == threading.get_ident():
@@ -201,8 +204,26 @@ class GracefulStop:
     def _handle(self, signum, frame) -> None:
         """The installed signal handler (the command's): says what the first Ctrl-C does."""
         first = not self.requested
-        self.request()
+        self.request(SIGNAL_NAMES.get(signum, f"signal {signum}"))
         if first and not self.quiet:
             print("\nstopping after the running trial(s) (press Ctrl-C again to abort them)", file=sys.stderr,
                   flush=True)
+
+    def abort_reason(self) -> str:
+        """The reason an aborted trial records: what asked to stop, then what aborted it (e.g. `aborted by a second
+        Ctrl-C (SIGINT)`, `aborted by SIGTERM after Ctrl-C (SIGINT)`)."""
+        causes = self.causes
+        if len(causes) < 2:
+            return "aborted by a stop request"
+        first, second = causes[0], causes[1]
+        return f"aborted by a second {second}" if first == second else f"aborted by {second} after {first}"
+
+    def trial_reason(self) -> str:
+        """Why a trial that a KeyboardInterrupt ended is FAIL: the abort (a second request), else an interrupt
+        that came without a request (a notebook kernel's interrupt, Python's own SIGINT handler)."""
+        return self.abort_reason() if self.aborted else INTERRUPTED
+
+
+SIGNAL_NAMES = {signal.SIGINT: "Ctrl-C (SIGINT)", signal.SIGTERM: "SIGTERM"}
+INTERRUPTED = "interrupted (KeyboardInterrupt)"  # a KeyboardInterrupt without a stop request: a kernel's interrupt
 

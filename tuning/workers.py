@@ -48,6 +48,7 @@ from optuna.trial import TrialState
 
 from model.dae import JitWarning
 from model.errors import RunError, RunWarning, one_line_warning
+from model.interrupt import caused_by_interrupt
 
 from .objective import Objective, TrialFailed
 from .space import distributions
@@ -287,13 +288,20 @@ def run_trials(study: optuna.Study, storage: BaseStorage, spec: RunSpec, claim: 
             with Heartbeat(trial, spec.heartbeat, spec.storage_url) if beats else contextlib.nullcontext():
                 values = obj(trial, spec.multi_objective, guard=stop.simulating())
         except TrialFailed:  # its reason is in its user attributes
+            if stop.aborted:  # the abort landed in the run: it is the reason, not the failure it caused
+                _set_reason(trial, stop.trial_reason())
             _tell(study, trial, number, spec, state=TrialState.FAIL)
             if stop.aborted:
                 raise KeyboardInterrupt from None
         except BaseException as exc:  # an abort (KeyboardInterrupt) or a bug: the trial fails, the error goes on
-            if _tell(study, trial, number, spec, state=TrialState.FAIL) is None and isinstance(exc, Exception) \
-                    and was_reaped(study, number):
+            interrupt = caused_by_interrupt(exc)
+            if interrupt:
+                _set_reason(trial, stop.trial_reason())
+            if _tell(study, trial, number, spec, state=TrialState.FAIL) is None and not interrupt \
+                    and isinstance(exc, Exception) and was_reaped(study, number):
                 return  # it came from writing to the trial another worker had reaped meanwhile: said, go on
+            if interrupt and not isinstance(exc, KeyboardInterrupt):
+                raise KeyboardInterrupt from exc
             raise
         else:
             after_tell(study, _tell(study, trial, number, spec, values=values), callbacks, stop)
@@ -307,8 +315,15 @@ def run_trials(study: optuna.Study, storage: BaseStorage, spec: RunSpec, claim: 
             one_trial()
             on_done()
     except KeyboardInterrupt:
-        return True
+        if stop.aborted:  # the stop's own abort: the run ends here, as asked
+            return True
+        raise  # an interrupt without a request (a kernel's, Python's own SIGINT handler): the caller's
     return stop.requested
+
+
+def _set_reason(trial: optuna.Trial, reason: str) -> None:
+    with contextlib.suppress(Exception):  # reaped meanwhile: its tell says so
+        trial.set_user_attr("fail_reason", reason)
 
 
 def trial_labels(spec: RunSpec) -> dict:
@@ -515,21 +530,38 @@ def run_parallel(spec: RunSpec, n_trials: int, workers: int, timeout: float | No
             failures.append(pickle.loads(errors.get()))
             halt.set()  # the others stop after their running trial
 
-    while any(p.is_alive() for p in procs):
-        if stop.requested:
-            halt.set()
+    try:
+        while any(p.is_alive() for p in procs):
+            if stop.requested:
+                halt.set()
+            for p in procs:
+                p.join(timeout=0.2)
+            collect()
+            if done.value > seen:
+                progress(done.value - seen)
+                seen = done.value
+    except KeyboardInterrupt:  # an interrupt without a stop request (the stop's handler never raises here): end now
+        halt.set()
         for p in procs:
-            p.join(timeout=0.2)
-        collect()
-        if done.value > seen:
-            progress(done.value - seen)
-            seen = done.value
+            p.kill()  # mid-write or not: the journal's torn-tail repair is made for it; the caller fails its trials
+        for p in procs:
+            p.join()
+        raise
     collect()
     if done.value > seen:
         progress(done.value - seen)
     if failures:
         raise failures[0]
     return stop.requested
+
+
+def fail_running(study: optuna.Study, storage: BaseStorage, spec: RunSpec, reason: str) -> int:
+    """Mark FAIL, with `reason`, the trials this run left RUNNING (an interrupt between a trial's take and its
+    tell; a killed worker's): in memory every RUNNING trial is this process's, elsewhere those of its run id."""
+    study_id = storage.get_study_id_from_name(study.study_name)
+    return sum(_fail(storage, study_id, t, reason)
+               for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,))
+               if spec.storage_url is None or t.user_attrs.get("run_id") == spec.run_id)
 
 
 def trials_of_run(study: optuna.Study, run_id: str) -> int:
