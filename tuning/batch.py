@@ -22,11 +22,17 @@ PR_SET_PDEATHSIG), and ends when its pipe closes.
 from __future__ import annotations
 
 import contextlib
+import io
 import multiprocessing as mp
 import os
 import pickle
 import signal
+import socket
+import subprocess
+import sys
+import warnings
 from collections.abc import Callable
+from multiprocessing.connection import Connection
 from typing import Any
 
 import optuna
@@ -34,6 +40,7 @@ from optuna.storages import BaseStorage
 from optuna.trial import TrialState
 
 from controllers import Gains
+from model.errors import RunWarning
 from model.interrupt import caused_by_interrupt
 
 from .objective import Objective, TrialFailed
@@ -62,15 +69,64 @@ def can_fork() -> bool:
     return start_method() == "fork"
 
 
-class Helper:
-    """A process that evaluates gain sets for the command: `submit(gains)`, then `result(stop)`."""
+# A started helper: a fresh interpreter that reads the objective from its socket, not multiprocessing's spawn, which
+# would import the caller's __main__ (a script without a main guard would run again in the helper)
+_START = ("import signal, sys; signal.signal(signal.SIGINT, signal.SIG_IGN); sys.path[:0] = sys.argv[3:]; "
+          "from tuning.batch import _started_main; _started_main(int(sys.argv[1]), int(sys.argv[2]))")
 
-    def __init__(self, objective: Objective) -> None:
-        ctx = mp.get_context("fork")
-        self._conn, child = ctx.Pipe()
-        self.proc = ctx.Process(target=_helper_main, args=(objective, child, os.getpid()), daemon=True)
-        self.proc.start()
-        child.close()
+
+class Helper:
+    """A process that evaluates gain sets for the command: `submit(gains)`, then `result(stop)`.
+
+    Forked where that is safe (`can_fork`): a copy of this process, ready at once. Elsewhere (a notebook kernel,
+    another thread alive) a fresh interpreter started with the objective pickled: it is `ready()` once it has
+    built its integrators (about a second), and until then the batch runs here, to the same values."""
+
+    def __init__(self, objective: Objective, fork: bool = True) -> None:
+        self.forked = fork
+        self.pid: int | None = None
+        if fork:
+            ctx = mp.get_context("fork")
+            self._conn, child = ctx.Pipe()
+            self.proc = ctx.Process(target=_helper_main, args=(objective, child, os.getpid()), daemon=True)
+            self.proc.start()
+            child.close()
+            self.pid, self._ready, self.error = self.proc.pid, True, None
+            return
+        mine, theirs = socket.socketpair()
+        try:
+            self.proc = subprocess.Popen(
+                [sys.executable, "-c", _START, str(theirs.fileno()), str(os.getpid()), *_search_path()],
+                pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL, start_new_session=True)  # no group signal
+        except BaseException:
+            mine.close()
+            raise
+        finally:
+            theirs.close()
+        self._conn = Connection(mine.detach())
+        self.pid, self._ready, self.error = self.proc.pid, False, None
+        self._conn.send(objective)  # about a kilobyte: within the socket's buffer, so this does not wait
+
+    def ready(self) -> bool:
+        """It has said it is ready (a started helper, once its integrators are built); False meanwhile, and for
+        good when it could not start (`error` says why)."""
+        if self._ready or self.error is not None:
+            return self._ready
+        try:
+            if not self._conn.poll(0):
+                if self.alive:
+                    return False
+                self.error = "it exited while starting"
+                return False
+            kind, what = self._conn.recv()
+        except (EOFError, OSError):
+            self.error = "it exited while starting"
+            return False
+        if kind == "ready":
+            self._ready = True
+        else:
+            self.error = what
+        return self._ready
 
     def submit(self, gains: Gains) -> bool:
         """Hand it a gain set; False when it is gone (its pipe is closed)."""
@@ -85,7 +141,7 @@ class Helper:
         process is gone. Waits inside `stop.simulating()`: a second Ctrl-C raises KeyboardInterrupt here."""
         with stop.simulating():
             while not self._conn.poll(0.05):
-                if not self.proc.is_alive():
+                if not self.alive:
                     return "died", HELPER_DIED
         try:
             return self._conn.recv()
@@ -94,26 +150,58 @@ class Helper:
 
     @property
     def alive(self) -> bool:
-        return self.proc.is_alive()
+        return self.proc.is_alive() if self.forked else self.proc.poll() is None
 
     def close(self, kill: bool = False) -> None:
-        """End the helper: at once (`kill`, an abort), or when it has read the end of its pipe."""
-        if kill and self.proc.is_alive():
+        """End the helper: at once (`kill`, an abort, or one still starting), or when it has read the end of its
+        pipe."""
+        kill = kill or not self._ready
+        if kill and self.alive:
             self.proc.kill()
         with contextlib.suppress(OSError, ValueError):
             if not kill:
                 self._conn.send(None)  # the end: it exits
             self._conn.close()
-        self.proc.join(timeout=5)
-        if self.proc.is_alive():
+        join = self.proc.join if self.forked else self.proc.wait
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            join(timeout=5)
+        if self.alive:
             self.proc.kill()
-            self.proc.join()
+            join()
+
+
+def _search_path() -> list[str]:
+    """This process's import path, for a started helper (a notebook's folder, a path a script inserted)."""
+    return [p if p else os.getcwd() for p in sys.path]
 
 
 def _helper_main(objective: Objective, conn, parent: int) -> None:
     _die_with_parent(parent)
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, signal.SIG_IGN)  # the command handles them (and kills this process to abort)
+    _serve(objective, conn)
+
+
+def _started_main(fd: int, parent: int) -> None:
+    """A started helper: read the objective, build its integrators, say ready (or why not), then serve."""
+    _die_with_parent(parent)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    conn = Connection(fd)
+    try:
+        objective = conn.recv()
+        objective.prepare()
+    except Exception as exc:  # a class this interpreter cannot import (defined in a notebook), a bug
+        with contextlib.suppress(OSError):
+            conn.send(("error", f"{type(exc).__name__}: {exc}"))
+        os._exit(1)
+    try:
+        conn.send(("ready", os.getpid()))
+    except OSError:  # the run ended while this one started
+        os._exit(0)
+    _serve(objective, conn)
+
+
+def _serve(objective: Objective, conn) -> None:
     while True:
         try:
             gains = conn.recv()
@@ -133,30 +221,63 @@ def _helper_main(objective: Objective, conn, parent: int) -> None:
             os._exit(0)
 
 
+def in_main(objective: Objective) -> str | None:
+    """The first class of `objective` defined in __main__ (a notebook's, a script's), which a started helper
+    cannot import; None when there is none."""
+    found: list[str] = []
+
+    class Finder(pickle.Pickler):
+        def persistent_id(self, obj):
+            cls = obj if isinstance(obj, type) else type(obj)
+            if not found and getattr(cls, "__module__", None) == "__main__":
+                found.append(cls.__qualname__)
+            return None
+
+    Finder(io.BytesIO()).dump(objective)
+    return found[0] if found else None
+
+
 def start_helpers(objective: Objective, n: int) -> list[Helper]:
-    """n helpers, or none where they cannot be forked (the batch is then evaluated in this process, to the same
-    values), or as many as could be started (a fork refused: out of memory or processes)."""
+    """n helpers: forked where that is safe, else started (a notebook kernel, another thread alive); none where they
+    cannot reach the objective (a class defined in __main__), or as many as could be started (a fork refused: out
+    of memory or processes). Fewer than n: one RunWarning says so, and the batch is evaluated here, to the same
+    values."""
     helpers: list[Helper] = []
-    if n > 0 and can_fork():
+    if n <= 0:
+        return helpers
+    fork = can_fork()
+    why = None if fork else (f"{cls} is defined in __main__, which a helper process cannot import"
+                             if (cls := in_main(objective)) else None)
+    if why is None:
         for _ in range(n):
             try:
-                helpers.append(Helper(objective))
-            except OSError:
+                helpers.append(Helper(objective, fork))
+            except OSError as exc:
+                why = f"a helper process could not start ({exc})"
                 break
+    if why is not None:
+        warn_in_process(why)
     return helpers
+
+
+def warn_in_process(why: str) -> None:
+    warnings.warn(f"jobs: {why}; the batch's trials run in this process, one after another (the same trials, on "
+                  "one core)", RunWarning, stacklevel=3)
 
 
 def run_batches(study: optuna.Study, storage: BaseStorage, spec: RunSpec, claim: Callable[[], bool],
                 stop: GracefulStop, helpers: list[Helper], jobs: int, on_done: Callable[[], None] = lambda: None,
-                callbacks: tuple[Callable, ...] = ()) -> bool:
+                callbacks: tuple[Callable, ...] = (), pids: set[int] | None = None) -> bool:
     """Claim up to `jobs` slots, draw their trials, evaluate them at once (in `helpers`, and here), tell them in
     order; repeat. Returns True when interrupted (as workers.run_trials).
 
     With a sampler that draws without a trial (`draw`: the per-joint sampler) the next batch is drawn while the
     helpers evaluate this one, from the trials finished before it (so one batch behind), and every trial of a
     batch goes to a helper, in turn; otherwise a batch is drawn once the one before is told, and this process
-    evaluates its first trial. Either way the draws do not depend on the helpers: without them the batch is evaluated
-    here, one trial after the other, to the same values."""
+    evaluates its first trial. Either way the draws do not depend on the helpers: without them (or while a started
+    helper is not ready yet) the batch is evaluated here, one trial after the other, to the same values. `pids`
+    collects the processes that evaluated a trial."""
+    pids = set() if pids is None else pids
     obj = spec.objective
     beats = spec.storage_url is not None
     attrs = trial_labels(spec)
@@ -183,6 +304,7 @@ def run_batches(study: optuna.Study, storage: BaseStorage, spec: RunSpec, claim:
             running[0] = -1
             return "failed", str(exc)
         running[0] = -1
+        pids.add(os.getpid())
         return "ok", ev
 
     def finish(trial: optuna.Trial, outcome: tuple[str, Any]) -> None:
@@ -213,8 +335,13 @@ def run_batches(study: optuna.Study, storage: BaseStorage, spec: RunSpec, claim:
                 # drawn ahead: this process draws the next batch meanwhile, the helpers run all of this one (in
                 # turn: one helper takes both trials of a batch of two, while this process draws the next two)
                 first = 0 if ahead else 1
+                for h in [h for h in live if not h.ready() and h.error is not None]:
+                    warn_in_process(f"a helper process could not start ({h.error})")
+                    live.remove(h)
+                    h.close(kill=True)
                 live[:] = [h for h in live if h.alive]
-                away = {i: live[(i - first) % len(live)] for i in range(first, k)} if live else {}
+                ready = [h for h in live if h.ready()]  # a started one is not, for its first second
+                away = {i: ready[(i - first) % len(ready)] for i in range(first, k)} if ready else {}
                 for i, h in list(away.items()):
                     if not h.submit(gains[i]):  # gone while idle: its trials run here
                         away = {j: g for j, g in away.items() if g is not h}
@@ -227,6 +354,8 @@ def run_batches(study: optuna.Study, storage: BaseStorage, spec: RunSpec, claim:
                     for i in range(k):
                         if i in away and away[i] not in dead:
                             outcomes[i] = away[i].result(stop)
+                            if outcomes[i][0] in ("ok", "failed"):
+                                pids.add(away[i].pid)
                             if outcomes[i][0] == "died":  # in this trial: the ones queued after it run here
                                 dead.append(away[i])
                                 live.remove(away[i])

@@ -33,6 +33,7 @@ from model.errors import InputError, RunError
 from .batch import run_batches, start_helpers
 from .objective import Objective, scenario_metrics
 from .problem import Problem
+from .progress import progress_bar
 from .refine import check_refine, refine_search
 from .space import SPACES, gains_to_params, params_to_gains
 from .storage import (
@@ -367,6 +368,7 @@ class TuningResult:
     objective: Objective | None = field(default=None, repr=False)  # the one that scored this run's trials
     run_id: str = ""  # the `run_id` user attribute of this run's trials
     planned_total: int | None = None  # trials the study was to hold at the end of this run (`total=` finishes it)
+    batch_pids: tuple[int, ...] = ()  # with jobs > 1: the processes that evaluated its trials (this one, helpers)
 
     @property
     def stopped_trials(self) -> list[optuna.trial.FrozenTrial]:
@@ -472,11 +474,7 @@ def execute(cfg: SearchConfig, stop: GracefulStop, log: Callable[[str], None], c
     helpers = start_helpers(obj, jobs - 1) if jobs > 1 and n_run > 1 else []
     bar = None
     if cfg.progress and n_run:
-        import sys
-
-        from tqdm import tqdm
-
-        bar = tqdm(total=n_run, file=sys.stderr, unit="trial", mininterval=0.5, dynamic_ncols=True)
+        bar = progress_bar(n_run)
 
     def progress(n: int = 1) -> None:
         """Advance the bar; its 'best' follows every feasible improvement (the summary's rule: the least
@@ -509,11 +507,12 @@ def execute(cfg: SearchConfig, stop: GracefulStop, log: Callable[[str], None], c
         return True
 
     cut = False  # a KeyboardInterrupt without a stop request ended the trials
+    pids: set[int] = set()  # the processes that evaluated this run's batches (run_batches)
 
     def outcome(best, closest, rows, interrupted, aborted, refine_wall, budget) -> TuningResult:
         return TuningResult(problem, study, best, closest, rows, interrupted, aborted, wall, n_run, refine_wall,
                             budget, display_url(cfg.storage) if shared else "in memory", obj,  # no password
-                            run_id=spec.run_id, planned_total=planned)
+                            run_id=spec.run_id, planned_total=planned, batch_pids=tuple(sorted(pids)))
 
     try:  # the bar is closed whatever happens: an error's line must not land on the bar's
         interrupted = False
@@ -525,7 +524,7 @@ def execute(cfg: SearchConfig, stop: GracefulStop, log: Callable[[str], None], c
                 used[0] = n_run - missing  # slots a dead worker claimed but never used
                 interrupted = run_trials(study, storage, spec, claim, stop, progress, callbacks)
         elif n_run and jobs > 1:
-            interrupted = run_batches(study, storage, spec, claim, stop, helpers, jobs, progress, callbacks)
+            interrupted = run_batches(study, storage, spec, claim, stop, helpers, jobs, progress, callbacks, pids)
         elif n_run:
             interrupted = run_trials(study, storage, spec, claim, stop, progress, callbacks)
         if shared:
