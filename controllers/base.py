@@ -31,7 +31,7 @@ import casadi as ca
 import numpy as np
 
 from model import DeltaRobot
-from model.errors import InputError
+from model.errors import InputError, did_you_mean
 from model.trajectories import Reference
 
 
@@ -114,7 +114,8 @@ class Gains:
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(map(str, data)) - known)
         if unknown:
-            raise GainsError(f"{source}: unknown gain {unknown[0]!r} (expected {', '.join(sorted(known))})")
+            raise GainsError(f"{source}: unknown gain {unknown[0]!r}{did_you_mean(unknown[0], known)} "
+                             f"(expected {', '.join(sorted(known))})")
         return cls(**data)
 
     def replace(self, **changes: Any) -> Gains:

@@ -94,3 +94,11 @@ def check_horizon(duration: float, dt: float | None = None, prefix: str = "") ->
         raise InputError(f"{prefix}duration: expected a positive number of seconds, got {duration!r}")
     if dt is not None and not (isinstance(dt, (int, float)) and math.isfinite(dt) and 0 < dt <= duration):
         raise InputError(f"{prefix}dt: expected 0 < dt <= duration, got {dt!r}")
+
+
+def did_you_mean(word: str, known) -> str:
+    """' (did you mean 'x'?)' for the known word nearest a misspelt one (difflib's ratio >= 0.6), else ''."""
+    import difflib
+
+    near = difflib.get_close_matches(str(word), [str(k) for k in known], n=1, cutoff=0.6)
+    return f" (did you mean {near[0]!r}?)" if near else ""

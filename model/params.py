@@ -12,7 +12,7 @@ from typing import Any
 
 import yaml
 
-from .errors import InputError
+from .errors import InputError, did_you_mean
 
 ALPHA = (0.0, 2.0 * math.pi / 3.0, 4.0 * math.pi / 3.0)  # rad, arm directions (fixed)
 FRICTION = ("viscous", "coulomb")  # the per-joint friction fields of DeltaParams
@@ -195,7 +195,8 @@ class DeltaParams:
         unknown = sorted(set(map(str, data)) - known)
         if unknown:
             name = unknown[0] if unknown[0].isidentifier() else repr(unknown[0])  # a key with a line break: one line
-            raise ParamsError(f"{name}: unknown parameter in {source} (known: {', '.join(sorted(known))})")
+            raise ParamsError(f"{name}: unknown parameter in {source}{did_you_mean(unknown[0], known)} "
+                              f"(known: {', '.join(sorted(known))})")
         return cls(**data)
 
     @classmethod

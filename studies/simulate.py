@@ -127,8 +127,9 @@ def simulate(
 def main(argv: list[str] | None = None) -> int:
     ap = ArgumentParser(prog="python -m studies.simulate", description=__doc__)
     controller_arg(ap, default=None, help_="control law (default: the one in --gains, else bsmc)")
-    ap.add_argument("--scenario", type=parse_scenario, default=1,
-                    help="1 nominal, 2 disturbed, 3 drive limits, 4 robust")
+    ap.add_argument("--scenario", type=parse_scenario, default=None,
+                    help="1 nominal, 2 disturbed, 3 drive limits, 4 robust (default: the --gains YAML's first "
+                         "scenario, else 1)")
     ap.add_argument("--gains", help="gains YAML (as exported by tuning.search); its model, formulation and "
                                     "requirements are the replay's unless a flag says otherwise")
     ap.add_argument("--params", help="plant parameters YAML (DeltaParams, with its joint friction, as "
@@ -139,7 +140,8 @@ def main(argv: list[str] | None = None) -> int:
                          "the --gains YAML's, else the paper's): gains tuned on one model, run on the true robot; "
                          "the verdict's baseline is the default gains on the same plant and model")
     add_run_options(ap)
-    ap.add_argument("--duration", type=float, default=10.0, help="horizon [s]")
+    ap.add_argument("--duration", type=float, default=None,
+                    help="horizon [s] (default: the --gains YAML's, else 10)")
     ap.add_argument("--dt", type=float, default=1e-3, help="output step [s]")
     ap.add_argument("--formulation", default=None, choices=sorted(FORMULATIONS),
                     help="plant model (default: the --gains YAML's, else reduced; scenarios 3 and 4 run the ode "
@@ -162,6 +164,14 @@ def main(argv: list[str] | None = None) -> int:
         gf = load_gains(a.gains, controller=a.controller)  # an explicit --controller must match the file
         a.controller = gf.controller
     a.controller = a.controller or "bsmc"
+    recorded = gf.tuned if gf is not None else {}
+    if a.scenario is None:
+        a.scenario = int(recorded["scenarios"][0]) if recorded.get("scenarios") else 1
+        if len(recorded.get("scenarios") or []) > 1:
+            print(f"note: replaying scenario {a.scenario} of the {', '.join(map(str, recorded['scenarios']))} the "
+                  "gains were tuned on (--scenario chooses)", file=sys.stderr)
+    if a.duration is None:
+        a.duration = float(recorded.get("duration") or 10.0)
     replay_path(a, gf, a.gains)
     rp = replay_conditions(a, gf)
     for r in rp.requirements:
@@ -296,9 +306,12 @@ def tuned_conditions_differ(tuned: dict, a, overrides: tuple[str, ...] = ()) -> 
     tuned_scale = tuned.get("disturbance_scale", 1.0)  # older files: tuned at the scenario's own amplitude
     if tuned and tuned_scale != a.disturbance_scale:
         diffs.append(f"disturbance scale {a.disturbance_scale:g} (tuned: {tuned_scale:g})")
-    changed = drive_overrides(a)
+    replayed = getattr(a, "replayed_drive", {})  # the YAML's own, not a flag's
+    changed = {k: v for k, v in drive_overrides(a).items() if k not in replayed}
     if changed and tuned:
-        diffs.append("drive " + ", ".join(f"{k}={v}" for k, v in changed.items()))
+        rec = getattr(a, "recorded_drive", {})
+        diffs.append("drive " + ", ".join(f"{k}={v}" + (f" (tuned: {rec[k]})" if k in rec else "")
+                                          for k, v in changed.items()))
     diffs += overrides
     return ("this replay differs from the conditions the gains were tuned on: " + "; ".join(diffs)) if diffs else None
 

@@ -35,8 +35,8 @@ def add_run_options(ap: argparse.ArgumentParser, seed: bool = True) -> None:
                    help="replace the scenario's own joint-torque disturbance (scenario: keep it)")
     if seed:
         g.add_argument("--seed", type=int, default=None, help="seed (random disturbance, samplers; default none)")
-    g.add_argument("--disturbance-scale", type=float, default=1.0, metavar="FACTOR",
-                   help="amplitude factor of the disturbance")
+    g.add_argument("--disturbance-scale", type=float, default=None, metavar="FACTOR",
+                   help="amplitude factor of the disturbance (default: the gains YAML's, else 1)")
     add_drive_options(ap)
 
 
@@ -61,13 +61,26 @@ def add_trajectory_options(g, default: str | None = DEFAULT_TRAJECTORY, dest: st
 
 
 def replay_path(a: argparse.Namespace, gf=None, path: str = "") -> None:
-    """Set a.trajectory and a.start for a replay: the flags where given, else what the gains YAML `gf`
-    records, else figure8 from home (a path file is read and checked here)."""
-    from .gains_io import recorded_start, recorded_trajectory
+    """Set the replay's conditions: the flags where given, else what the gains YAML `gf` records, else the
+    defaults. a.trajectory and a.start (figure8 from home; a path file is read and checked here), and where the
+    command has them, a.disturbance_scale (1) and the drive options of a.scenario: the YAML's recorded drive and
+    loop settings for that scenario (a.replayed_drive lists those taken from the file, for the note)."""
+    from .gains_io import recorded_drive, recorded_start, recorded_trajectory
 
     a.trajectory = read_trajectory(a, recorded=recorded_trajectory(gf, path))
     if a.start is None:
         a.start = recorded_start(gf, path) or "home"
+    if hasattr(a, "disturbance_scale") and a.disturbance_scale is None:
+        scale = gf.tuned.get("disturbance_scale") if gf is not None else None
+        a.disturbance_scale = 1.0 if scale is None else float(scale)
+    a.replayed_drive = {}
+    flags = [k for k in (*DRIVE_OPTIONS, "delay") if hasattr(a, f"drive_{k}")]
+    if flags and isinstance(getattr(a, "scenario", None), int):
+        a.recorded_drive = recorded_drive(gf, a.scenario, flags)
+        for k, v in a.recorded_drive.items():
+            if getattr(a, f"drive_{k}") is None:
+                setattr(a, f"drive_{k}", v)
+                a.replayed_drive[k] = v
 
 
 def read_trajectory(a: argparse.Namespace, dest: str = "trajectory", recorded: object = None) -> Trajectory:
@@ -117,7 +130,8 @@ DRIVE_OPTIONS = {  # CLI flag -> (type, metavar, help); each overrides the scena
 
 
 def add_drive_options(ap: argparse.ArgumentParser) -> None:
-    g = ap.add_argument_group("drive (each overrides the scenario's own value; default: the scenario's)")
+    g = ap.add_argument_group("drive (each overrides the scenario's own value; default: what a gains YAML records "
+                              "for the scenario, else the scenario's)")
     for name, (typ, metavar, help_) in DRIVE_OPTIONS.items():
         g.add_argument("--" + name.replace("_", "-"), dest=f"drive_{name}", type=typ, default=None, metavar=metavar,
                        help=help_)

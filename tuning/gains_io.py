@@ -9,6 +9,7 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -17,7 +18,7 @@ import yaml
 
 from controllers import CONTROLLERS, Gains, get_controller
 from model import DeltaParams
-from model.errors import InputError
+from model.errors import InputError, did_you_mean
 from model.params import read_yaml, write_text_atomic
 
 TOP_KEYS = ("controller", "gains", "tuned", "model")
@@ -84,15 +85,53 @@ def recorded_start(gf: GainsFile | None, path: str | os.PathLike[str] = "") -> s
     return start
 
 
-def load_gains(path: str | os.PathLike[str], controller: str | None = None) -> GainsFile:
-    """Load and validate; `controller` is the one the caller expects (None: any)."""
+def recorded_drive(gf: GainsFile | None, scenario: int, flaggable: Iterable[str]) -> dict[str, Any]:
+    """The drive and loop settings the YAML records for `scenario` (its `drive` and `settings` sections) where they
+    differ from the scenario's own, for the fields in `flaggable` (those a command's flags set): the overrides that
+    rebuild the conditions the gains were tuned on. Empty for no file, another scenario, or an older file."""
+    import dataclasses
+
+    from model.scenarios import get_scenario
+
+    if gf is None:
+        return {}
+    pick = lambda section: (gf.tuned.get(section) or {}).get(scenario, (gf.tuned.get(section) or {}).get(  # noqa: E731
+        str(scenario)))
+    drive, settings = pick("drive"), pick("settings")
+    if drive is None and settings is None:
+        return {}
+    sc = get_scenario(scenario)
+    own = dataclasses.asdict(sc.drive)
+    out: dict[str, Any] = {}
+    for k in flaggable:
+        if drive is not None and k in own:
+            if k in drive:
+                value = drive[k]
+            elif isinstance(own[k], bool) or own[k] is None:
+                value = False if isinstance(own[k], bool) else None  # the export leaves out None and False
+            else:
+                continue  # left out: None or 0, which the file does not tell apart
+            if value != own[k]:
+                out[k] = value
+        elif settings is not None and k in settings and settings[k] != getattr(sc.settings, k, settings[k]):
+            out[k] = settings[k]
+    return out
+
+
+def load_gains(path: str | os.PathLike[str], controller: str | None = None, problem_cls: type | None = None
+               ) -> GainsFile:
+    """Load and validate; `controller` is the one the caller expects (None: any). Every section is strict: an
+    unknown key or a value of the wrong type raises GainsFileError naming the file, the section and the key (with
+    the nearest valid key for a misspelt one); `tuned` holds what the export writes for `problem_cls` (default
+    tuning.Problem; a subclass adds its fields, tuning/tuned.py)."""
     path = Path(path)
     doc = read_yaml(path, GainsFileError)
     if not isinstance(doc, dict):
         raise GainsFileError(f"{path}: expected a mapping with keys {', '.join(TOP_KEYS)}")
     unknown = sorted(set(map(str, doc)) - set(TOP_KEYS))
     if unknown:
-        raise GainsFileError(f"{path}: unknown key {unknown[0]!r} (expected {', '.join(TOP_KEYS)})")
+        raise GainsFileError(f"{path}: unknown key {unknown[0]!r}{did_you_mean(unknown[0], TOP_KEYS)} "
+                             f"(expected {', '.join(TOP_KEYS)})")
     name = doc.get("controller")
     if not isinstance(name, str) or name not in CONTROLLERS:  # a list is no name (and unhashable)
         raise GainsFileError(f"{path}: controller: expected one of {', '.join(CONTROLLERS)}, got {name!r}")
@@ -114,4 +153,9 @@ def load_gains(path: str | os.PathLike[str], controller: str | None = None) -> G
     tuned = doc.get("tuned") or {}
     if not isinstance(tuned, dict):
         raise GainsFileError(f"{path}: tuned: expected a mapping")
+    from .tuned import check_tuned
+
+    fault = check_tuned(tuned, problem_cls.added_fields() if problem_cls is not None else ())
+    if fault is not None:
+        raise GainsFileError(f"{path}: {fault}")
     return GainsFile(name, gains, tuned, model)

@@ -437,12 +437,20 @@ class Problem:
             out["disturbance_seed"] = int(self.disturbance_seed)
         else:
             out.pop("disturbance_seed")
+        if added := self.added_fields():  # a subclass's: so that any reader of the YAML takes them
+            out["added_fields"] = added
         return out
+
+    @classmethod
+    def added_fields(cls) -> list[str]:
+        """The fields this subclass adds to Problem (none for Problem itself)."""
+        return [f.name for f in dataclasses.fields(cls) if f.name not in _BASE_FIELDS]
 
     def replace(self, **changes: Any) -> Problem:
         return dataclasses.replace(self, **changes)
 
 
+_BASE_FIELDS = frozenset(f.name for f in dataclasses.fields(Problem))
 _NAMED = {"controller", "scenarios", "cost", "effort_weight", "max_torque", "robust", "robust_cvar", "drive",
           "disturbance_scale", "requirements", "trajectory", "start", "disturbance", "disturbance_seed", "duration",
           "multi_objective", "formulation", "robust_seed",

@@ -38,7 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from controllers.results import CONVERGENCE_BAND
-from model.errors import InputError
+from model.errors import InputError, did_you_mean
 from model.params import read_yaml
 
 METRICS = {  # name -> (what, SI unit, accepted unit suffixes and their power of ten to SI)
@@ -148,7 +148,9 @@ def load_requirements(path: str | Path, source: str = "requirements") -> list[Re
     `source` and the file."""
     doc = read_yaml(Path(path), RequirementError)
     if not isinstance(doc, dict) or set(doc) != {"require"} or not isinstance(doc["require"], list):
-        raise RequirementError(f"{source}: {path}: expected a mapping with one key 'require' holding a list "
+        other = next((k for k in doc if k != "require"), None) if isinstance(doc, dict) else None
+        hint = f": unknown key {other!r}{did_you_mean(other, ('require',))}" if other is not None else ""
+        raise RequirementError(f"{source}: {path}{hint}: expected a mapping with one key 'require' holding a list "
                                f"of requirements ({EXAMPLE})")
     return [parse_requirement(r, f"{source}: {path}") for r in doc["require"]]
 
