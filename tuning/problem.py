@@ -21,7 +21,8 @@ import argparse
 import dataclasses
 import hashlib
 import math
-from collections.abc import Callable, Mapping
+import numbers
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -279,11 +280,13 @@ class Problem:
             set_("controller", self.controller.name)
         if self.controller not in CONTROLLERS:
             raise ProblemError("controller", f"unknown {self.controller!r}, expected one of {', '.join(CONTROLLERS)}")
-        try:
-            scen = tuple(dict.fromkeys(int(s) for s in (
-                (self.scenarios,) if isinstance(self.scenarios, int) else self.scenarios)))
-        except (TypeError, ValueError):
-            raise ProblemError("scenarios", f"expected scenario numbers, got {self.scenarios!r}") from None
+        one = isinstance(self.scenarios, numbers.Integral) and not isinstance(self.scenarios, bool)
+        items = (self.scenarios,) if one else self.scenarios
+        if isinstance(items, str | bytes | Mapping) or not isinstance(items, Iterable) \
+                or not all(isinstance(s, numbers.Integral) and not isinstance(s, bool) for s in items):
+            raise ProblemError("scenarios", f"expected a scenario number or a tuple of them, e.g. (2,) or (2, 3), "
+                                            f"got {self.scenarios!r}")
+        scen = tuple(dict.fromkeys(int(s) for s in items))
         if not scen:
             raise ProblemError("scenarios", "give at least one scenario")
         for s in scen:
@@ -332,8 +335,14 @@ class Problem:
                                               f"{self.robust_cvar}")
         if self.multi_objective and len(scen) < 2:
             raise ProblemError("multi_objective", "needs two or more scenarios, one objective each")
-        reqs = tuple(r if isinstance(r, Requirement) else parse_requirement(r, "requirements")
-                     for r in self.requirements)
+        given = self.requirements
+        if isinstance(given, str | Requirement):  # one requirement, as a user types it
+            given = (given,)
+        if isinstance(given, bytes | Mapping) or not isinstance(given, Iterable) \
+                or not all(isinstance(r, str | Requirement) for r in given):
+            raise ProblemError("requirements", "expected a requirement text (e.g. 'peak<=500'), a Requirement or a "
+                                               f"tuple of them, got {given!r}")
+        reqs = tuple(r if isinstance(r, Requirement) else parse_requirement(r, "requirements") for r in given)
         try:
             check_scenarios(list(reqs), scen)
         except InputError as exc:
