@@ -399,6 +399,27 @@ def shared_loop(controller: str | type[Controller], settings: LoopSettings | Non
     return loop
 
 
+def thread_loops() -> OrderedDict:
+    """This thread's `shared_loop` cache (made empty if it has none), for a thread that works for this one while
+    it waits (`using_loops`)."""
+    cache = getattr(_shared, "loops", None)
+    if cache is None:
+        cache = _shared.loops = OrderedDict()
+    return cache
+
+
+@contextlib.contextmanager
+def using_loops(cache: OrderedDict):
+    """This thread uses `cache` (another thread's `thread_loops()`, whose thread waits meanwhile: a loop is never
+    used by two threads at once) as its `shared_loop` cache within the block."""
+    before = getattr(_shared, "loops", None)
+    _shared.loops = cache
+    try:
+        yield
+    finally:
+        _shared.loops = before
+
+
 def simulate(controller: str | type[Controller], gains: Gains | None = None, scenario: Scenario | int = 1, *,
              duration: float = 10.0, dt: float = 1e-3, start: str = "home", params: DeltaParams | None = None,
              nominal: DeltaParams | None = None, settings: LoopSettings | None = None, offset=None) -> SimResult:

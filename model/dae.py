@@ -25,6 +25,7 @@ import casadi as ca
 import numpy as np
 
 from .errors import InputError
+from .interrupt import run_to_end
 from .robot import DeltaRobot
 
 
@@ -219,7 +220,7 @@ class IntegratorOptions:
                 "jit": True, "compiler": "shell", "jit_temp_suffix": False, "jit_cleanup": False,
                 "jit_options": {
                     "cleanup": False,  # the folder goes at exit (_jit_dir); CasADi would race us
-                    "compiler": f"{shlex.quote(sys.executable)} {shlex.quote(str(JIT_CACHE_SCRIPT))} gcc",
+                    "compiler": JIT_CACHE_COMMAND, "linker": JIT_CACHE_COMMAND,
                     "flags": ["-O1"], "verbose": False, "directory": _jit_dir(),
                 },
             })
@@ -227,6 +228,9 @@ class IntegratorOptions:
 
 
 JIT_CACHE_SCRIPT = Path(__file__).with_name("jit_cache.py")
+JIT_INTERRUPTED = "jit-interrupted"  # jit_cache.INTERRUPTED: the script runs alone, importing nothing of ours
+# -I -S: no site, no user path: it starts in milliseconds (CasADi's system() ignores SIGINT while it runs)
+JIT_CACHE_COMMAND = f"{shlex.quote(sys.executable)} -I -S {shlex.quote(str(JIT_CACHE_SCRIPT))} gcc"
 _JIT_ROOT: str | None = None
 
 
@@ -289,9 +293,8 @@ def in_folder(folder: str | os.PathLike, fn, *args, **kwargs):
         except BaseException as exc:  # handed to the caller
             out["error"] = exc
 
-    t = threading.Thread(target=body, name="delta-jit-build", daemon=True)
-    t.start()
-    t.join()
+    # a Ctrl-C meanwhile is raised once the build is done: it must not go on beside the caller
+    run_to_end(body, "delta-jit-build")
     if out.get("shared"):
         _warn_once("cwd", "this system gives no thread a working folder of its own (unshare(CLONE_FS)): the JIT "
                           "build changes the process's working folder while it runs, one build at a time")
@@ -319,7 +322,7 @@ def compiled(f: ca.Function, options: IntegratorOptions) -> ca.Function:
             return in_folder(jit["jit_options"]["directory"], ca.Function, f.name(), f.sx_in(), f.call(f.sx_in()),
                              f.name_in(), f.name_out(), jit)
         except RuntimeError:
-            _jit_failed(f.name())
+            _jit_failed(f.name(), jit["jit_options"]["directory"])
     else:
         _jit_off(options)
     return f
@@ -343,7 +346,11 @@ def _jit_off(options: IntegratorOptions) -> None:
         _warn_once("nocc", "no C compiler (gcc) found: CasADi graphs run interpreted, about 4.5x slower")
 
 
-def _jit_failed(name: str) -> None:
+def _jit_failed(name: str, folder: str) -> None:
+    """A failed JIT build: a Ctrl-C that killed the compiler (jit_cache.py left its mark) is raised as one;
+    anything else falls back to the interpreted graph, said once."""
+    if os.path.exists(os.path.join(folder, JIT_INTERRUPTED)):
+        raise KeyboardInterrupt(f"the JIT build of {name!r} was interrupted")
     _warn_once("fail", f"JIT compilation of {name!r} failed: running interpreted, about 4.5x slower")
 
 
@@ -371,7 +378,7 @@ def make_integrator(name: str, dae: dict, grid: list[float], options: Integrator
             o = opts(True)
             return in_folder(o["jit_options"]["directory"], ca.integrator, name, solver, dae, 0.0, grid, o)
         except RuntimeError:
-            _jit_failed(name)
+            _jit_failed(name, o["jit_options"]["directory"])
     else:
         _jit_off(options)
     return ca.integrator(name, solver, dae, 0.0, grid, opts(False))

@@ -17,6 +17,7 @@ most one simulation later.
 
 from __future__ import annotations
 
+import contextlib
 import threading
 from collections.abc import Callable
 from typing import TypeVar
@@ -52,22 +53,64 @@ def interruptible(fn: Callable[..., T], /, *args, cancel: Callable[[], None] | N
         except BaseException as exc:  # handed to the caller
             out["error"] = exc
 
-    t = threading.Thread(target=body, name="delta-casadi-call", daemon=True)
-    t.start()
-    interrupt: BaseException | None = None
-    while True:
-        try:
-            t.join()
-            break
-        except KeyboardInterrupt as exc:  # the call goes on: wait for it, then raise (a later one adds nothing)
-            if interrupt is None and cancel is not None:
-                cancel()
-            interrupt = interrupt or exc
-    if interrupt is not None:
-        raise interrupt
+    run_to_end(body, "delta-casadi-call", cancel)
     if "error" in out:
         raise out["error"]
     return out["value"]
+
+
+_WAITING: set[int] = set()  # threads blocked in run_to_end: they hold no lock, so a fork beside them is safe
+
+
+@contextlib.contextmanager
+def waiting():
+    """This thread only waits meanwhile (for another thread to end), holding no lock (`waiting_threads`)."""
+    me = threading.get_ident()
+    _WAITING.add(me)
+    try:
+        yield
+    finally:
+        _WAITING.discard(me)
+
+
+def waiting_threads() -> int:
+    """How many threads are only waiting for another to end (run_to_end)."""
+    return len(_WAITING)
+
+
+def run_to_end(target: Callable[[], None], name: str, cancel: Callable[[], None] | None = None) -> None:
+    """target() in a new thread, waited for to its end even through a KeyboardInterrupt (which is raised once it has
+    ended): its CasADi call must not run on beside the caller's next one. `cancel`: called at the first interrupt.
+
+    The end is an Event the thread sets, not Thread.join: in Python 3.11 a KeyboardInterrupt inside join() can mark
+    a thread that still runs as stopped (the next join returns at once)."""
+    done = threading.Event()
+
+    def body() -> None:
+        try:
+            target()
+        finally:
+            done.set()
+
+    interrupt: BaseException | None = None
+    t = threading.Thread(target=body, name=name, daemon=True)
+    with waiting():
+        try:
+            t.start()  # waits for the thread to run: an interrupt can land here too
+        except KeyboardInterrupt as exc:
+            interrupt = exc
+            if t.ident is None:  # it never started: nothing runs
+                raise
+        while True:
+            try:
+                done.wait()
+                break
+            except KeyboardInterrupt as exc:  # the call goes on: wait for it, then raise (a later one adds nothing)
+                if interrupt is None and cancel is not None:
+                    cancel()
+                interrupt = interrupt or exc
+    if interrupt is not None:
+        raise interrupt
 
 
 def caused_by_interrupt(exc: BaseException) -> bool:

@@ -143,6 +143,8 @@ class Helper:
             while not self._conn.poll(0.05):
                 if not self.alive:
                     return "died", HELPER_DIED
+                if stop.aborted:  # asked from another thread (tune's interrupt): no need to wait for the helper
+                    raise KeyboardInterrupt
         try:
             return self._conn.recv()
         except (EOFError, OSError):

@@ -26,9 +26,10 @@ from optuna.study import StudyDirection
 from optuna.trial import TrialState
 
 from controllers import Gains, get_controller
-from controllers.closed_loop import SimulationError
+from controllers.closed_loop import SimulationError, thread_loops, using_loops
 from model import DeltaParams
 from model.errors import InputError, RunError
+from model.interrupt import run_to_end
 
 from .batch import run_batches, start_helpers
 from .objective import Objective, scenario_metrics
@@ -681,6 +682,42 @@ def tune(
             from optuna.storages import InMemoryStorage
 
             mem = InMemoryStorage()
-        return execute(cfg, stop or GracefulStop(), lambda _: None, callbacks, storage=mem)
+        stop = stop or GracefulStop()
+        return run_stoppable(lambda: execute(cfg, stop, lambda _: None, callbacks, storage=mem), stop)
     except (InputError, RunError) as exc:  # said in this function's own argument names
         raise exc.said_in(TUNE_TERMS) from None
+
+
+def run_stoppable(job: Callable[[], TuningResult], stop: GracefulStop) -> TuningResult:
+    """job() in a thread of its own while this one waits: a KeyboardInterrupt here (a kernel's interrupt, a
+    Ctrl-C without a handler) can then only land in the waiting, never inside CasADi (which takes it for a failed
+    call) or a storage write. It asks the job to stop at once (`GracefulStop.interrupt`: the running simulation
+    ends, its trial is failed as interrupted, no verdict replay), waits for it, and raises `Interrupted` with its
+    result. A KeyboardInterrupt here before the job started raises as it is."""
+    box: dict = {}
+    loops = thread_loops()  # the caller's loops and integrators, built once per thread (shared_loop)
+
+    def body() -> None:
+        try:
+            with using_loops(loops):
+                box["value"] = job()
+        except BaseException as exc:  # handed to the caller
+            box["error"] = exc
+
+    def on_interrupt() -> None:
+        stop.interrupt()  # the job sees it at its running simulation's end
+
+    interrupted = False
+    try:
+        run_to_end(body, "delta-tune", on_interrupt)  # raises the first interrupt once the job has ended
+    except KeyboardInterrupt:
+        if not box:  # it never started
+            raise
+        interrupted = True
+    if "error" in box:
+        raise box["error"]
+    res = box["value"]
+    if interrupted:
+        res.interrupted = True
+        raise Interrupted(res)
+    return res

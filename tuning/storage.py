@@ -69,6 +69,7 @@ from optuna.storages import JournalStorage, RDBStorage
 from optuna.storages.journal import JournalFileBackend, JournalFileOpenLock, JournalFileSymlinkLock
 
 from model.errors import InputError, RunError, RunWarning
+from model.interrupt import interruptible
 
 DEFAULT_STORAGE = "journal:runs/optuna-journal.log"
 TORN_SUFFIX = ".torn"
@@ -338,12 +339,16 @@ class JournalFile(JournalFileBackend):
         super().__init__(file_path, lock_obj=JournalLock(file_path))
         if repair:
             try:
-                repair_tail(self._file_path, self._lock)
+                interruptible(repair_tail, self._file_path, self._lock)
             except OSError as exc:  # a read-only file or folder: the stock reader skips the tail anyway
                 _warn(f"{self._file_path}: the torn last record was not cut ({exc})")
 
     def append_logs(self, logs) -> None:
         data = ("\n".join(json.dumps(log, separators=(",", ":")) for log in logs) + "\n").encode("utf-8")
+        # whole or not at all, the lock released: a Ctrl-C meanwhile (no handler: a notebook's) is raised after
+        interruptible(self._append, data)
+
+    def _append(self, data: bytes) -> None:
         with self._lock:
             fd = _open_rw(self._file_path)
             try:

@@ -156,6 +156,7 @@ class GracefulStop:
     restore: bool = True  # False for a CLI: a late signal then only sets a flag while the process ends
     quiet: bool = False  # worker processes: the command itself says it once (Ctrl-C reaches the whole group)
     causes: list[str] = field(default_factory=list)  # what requested, in order (abort_reason)
+    interrupted: bool = False  # a KeyboardInterrupt reached tune (interrupt)
 
     @contextlib.contextmanager
     def simulating(self):
@@ -218,10 +219,19 @@ class GracefulStop:
         first, second = causes[0], causes[1]
         return f"aborted by a second {second}" if first == second else f"aborted by {second} after {first}"
 
+    def interrupt(self) -> None:
+        """A KeyboardInterrupt that reached `tune` (a notebook kernel's interrupt, Python's own SIGINT handler): the
+        running trial ends at once, as with an abort, failed as interrupted (from another thread: the running
+        simulation stops at its end)."""
+        self.interrupted = True
+        if not self.requested:
+            self.request("KeyboardInterrupt")
+        self.request("KeyboardInterrupt")
+
     def trial_reason(self) -> str:
-        """Why a trial that a KeyboardInterrupt ended is FAIL: the abort (a second request), else an interrupt
-        that came without a request (a notebook kernel's interrupt, Python's own SIGINT handler)."""
-        return self.abort_reason() if self.aborted else INTERRUPTED
+        """Why a trial that a KeyboardInterrupt ended is FAIL: an interrupt that came without a request (a notebook
+        kernel's interrupt, Python's own SIGINT handler), else the abort (a second request)."""
+        return INTERRUPTED if self.interrupted or not self.aborted else self.abort_reason()
 
 
 SIGNAL_NAMES = {signal.SIGINT: "Ctrl-C (SIGINT)", signal.SIGTERM: "SIGTERM"}

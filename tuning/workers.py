@@ -48,7 +48,7 @@ from optuna.trial import TrialState
 
 from model.dae import JitWarning
 from model.errors import RunError, RunWarning, one_line_warning
-from model.interrupt import caused_by_interrupt
+from model.interrupt import caused_by_interrupt, interruptible, waiting_threads
 
 from .objective import Objective, TrialFailed
 from .space import distributions
@@ -61,7 +61,8 @@ def start_method() -> str:
     modules and compiled integrators copied, not shared; the parent calls no integrator while they
     run); spawn elsewhere (macOS, where fork is unsafe, and Windows), and whenever a thread is alive,
     since a forked child inherits any lock a thread held. `Objective` pickles without its loops."""
-    if sys.platform.startswith("linux") and threading.active_count() == 1:
+    # a thread only waiting for this one (tune's caller: tuning.job.run_stoppable) holds no lock
+    if sys.platform.startswith("linux") and threading.active_count() - waiting_threads() == 1:
         return "fork"
     return "spawn"
 
@@ -337,7 +338,13 @@ def trial_labels(spec: RunSpec) -> dict:
 def take_trial(study: optuna.Study, storage: BaseStorage, attrs: dict, distributions: dict | None, beats: bool,
                params: dict | None = None) -> optuna.Trial:
     """The next trial, labelled with `attrs`: born with them (and its gains) in one write on a shared storage
-    (`_ask`), as Optuna's ask makes it in memory (`params`, drawn already: created with them there too)."""
+    (`_ask`), as Optuna's ask makes it in memory (`params`, drawn already: created with them there too). Taken
+    whole: a Ctrl-C meanwhile is raised once it carries its labels (the run's interrupt fails it by its run id)."""
+    return interruptible(_take_trial, study, storage, attrs, distributions, beats, params)
+
+
+def _take_trial(study: optuna.Study, storage: BaseStorage, attrs: dict, distributions: dict | None, beats: bool,
+                params: dict | None = None) -> optuna.Trial:
     if beats or params is not None:
         trial = _ask(study, storage, attrs if beats else {}, distributions, params)
     else:
