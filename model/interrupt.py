@@ -59,6 +59,7 @@ def interruptible(fn: Callable[..., T], /, *args, cancel: Callable[[], None] | N
     return out["value"]
 
 
+POLL = 0.05  # s: how soon a waiting thread sees an interrupt that another thread received
 _WAITING: set[int] = set()  # threads blocked in run_to_end: they hold no lock, so a fork beside them is safe
 
 
@@ -83,7 +84,7 @@ def run_to_end(target: Callable[[], None], name: str, cancel: Callable[[], None]
     ended): its CasADi call must not run on beside the caller's next one. `cancel`: called at the first interrupt.
 
     The end is an Event the thread sets, not Thread.join: in Python 3.11 a KeyboardInterrupt inside join() can mark
-    a thread that still runs as stopped (the next join returns at once)."""
+    a thread that still runs as stopped (the next join returns at once). It is waited for in POLL slices."""
     done = threading.Event()
 
     def body() -> None:
@@ -103,7 +104,10 @@ def run_to_end(target: Callable[[], None], name: str, cancel: Callable[[], None]
                 raise
         while True:
             try:
-                done.wait()
+                # in slices: a process's signal may be taken by another thread, and only this one's next
+                # bytecode, not its blocked wait, runs the handler that raises KeyboardInterrupt
+                while not done.wait(POLL):
+                    pass
                 break
             except KeyboardInterrupt as exc:  # the call goes on: wait for it, then raise (a later one adds nothing)
                 if interrupt is None and cancel is not None:

@@ -10,6 +10,7 @@ import dataclasses
 import datetime
 import os
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -179,6 +180,76 @@ def bench_workers(n_trials: int, pg_url: str | None, problem: Problem | None = N
     first = df.groupby("storage")["trials/s, first to last trial"].transform("first")
     df["speedup, first to last"] = df["trials/s, first to last trial"] / first
     return df
+
+
+NOTEBOOK_CODE = """
+import os
+import time
+from tuning import Problem, tune
+p = Problem(controller="bsmc", scenarios=(2,))
+tune(p, n_trials=2, jobs=1, verdict=False)  # the integrators built: the runs below are the tuning alone
+for jobs in (1, 2):
+    t0 = time.perf_counter()
+    r = tune(p, n_trials={n}, seed=0, jobs=jobs, verdict=False)
+    helpers = len([q for q in r.batch_pids if q != os.getpid()])  # processes beside this one that evaluated
+    print("RESULT", jobs, {n} / (time.perf_counter() - t0), helpers, flush=True)
+"""
+
+
+def bench_notebook(n_trials: int, repeat: int = 2) -> pd.DataFrame | None:
+    """tune(BSMC, scenario 2, n_trials) with jobs 1 and 2, in a script's process and in a Jupyter kernel (ipykernel
+    through jupyter_client), the two interleaved `repeat` times; the helpers' start-up is in the time (a kernel
+    starts its helper, a script forks it). None without jupyter_client and ipykernel (the `test` extra)."""
+    try:
+        import queue
+
+        import jupyter_client
+    except ImportError:
+        return None
+    code = NOTEBOOK_CODE.format(n=n_trials)
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(Path(__file__).resolve().parents[1]) + os.pathsep + env.get("PYTHONPATH", "")
+    rows = []
+
+    def parse(text: str, where: str) -> None:
+        for line in text.splitlines():
+            if line.startswith("RESULT "):
+                _, jobs, rate, procs = line.split()
+                rows.append({"where": where, "jobs": int(jobs), "trials/s": float(rate), "helpers": int(procs)})
+
+    with tempfile.TemporaryDirectory() as tmp:
+        km = jupyter_client.KernelManager(kernel_name="python3")
+        km.start_kernel(env=env, cwd=tmp, stderr=subprocess.DEVNULL)  # its own start-up notes
+        kc = km.client()
+        kc.start_channels()
+        try:
+            kc.wait_for_ready(timeout=120)
+            for _ in range(repeat):
+                r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp, env=env,
+                                   timeout=1800)
+                parse(r.stdout, "script")
+                msg_id, text = kc.execute(code), ""
+                while True:
+                    try:
+                        m = kc.get_iopub_msg(timeout=1800)
+                    except queue.Empty:
+                        break
+                    if m["parent_header"].get("msg_id") != msg_id:
+                        continue
+                    if m["msg_type"] == "stream" and m["content"]["name"] == "stdout":
+                        text += m["content"]["text"]
+                    if m["msg_type"] == "status" and m["content"]["execution_state"] == "idle":
+                        break
+                parse(text, "kernel")
+        finally:
+            kc.stop_channels()
+            km.shutdown_kernel(now=True)
+    df = pd.DataFrame(rows)
+    if df.empty:
+        return df
+    return (df.groupby(["where", "jobs"], sort=False)
+            .agg(**{"trials/s (median)": ("trials/s", "median"), "min": ("trials/s", "min"),
+                    "max": ("trials/s", "max"), "helpers": ("helpers", "max")}).reset_index())
 
 
 def python_loop_sampled(loop: ClosedLoop, scenario, rate: float = 1000.0, duration: float = 10.0) -> float:
@@ -351,7 +422,7 @@ def bench_codegen(calls: int = 100_000) -> pd.DataFrame:
 
 
 SECTIONS = ("build", "runs", "sampled", "scaling", "baseline", "requirements", "tuning", "search", "scale",
-            "workers", "codegen")  # printed order
+            "workers", "codegen", "notebook")  # printed order
 
 
 def parse_sections(text: str) -> tuple[str, ...]:
@@ -453,6 +524,15 @@ def main(argv: list[str] | None = None, problem_cls: type[Problem] = Problem) ->
               file=sys.stderr)
         gen = bench_codegen()
         print(format_table(gen, nan="-"))
+    note = None
+    if "notebook" in sections:
+        nt = 120 if a.quick else 480
+        print(f"\na notebook against a script: tune, {nt} trials, BSMC, scenario 2, in memory", file=sys.stderr)
+        note = bench_notebook(nt, 1 if a.quick else 3)
+        if note is None:
+            print("(skipped: needs jupyter_client and ipykernel, the test extra)")
+        else:
+            print(format_table(note, nan="-"))
 
     def med(c, s, jit=True, form="reduced"):
         r = runs[(runs.controller == c) & (runs.scenario == s) & (runs.jit == jit) & (runs.formulation == form)]
@@ -514,6 +594,12 @@ def main(argv: list[str] | None = None, problem_cls: type[Problem] = Problem) ->
             key = r["controller"].replace("-", "_")
             print(f"codegen_{key}_us_per_call: {r['median [us]']:.3f}")
             print(f"codegen_{key}_share_of_1ms_pct: {r['share of 1 ms [%]']:.3f}")
+    if note is not None and not note.empty:
+        for jobs in (1, 2):
+            k = note[(note["where"] == "kernel") & (note.jobs == jobs)]["trials/s (median)"]
+            sc = note[(note["where"] == "script") & (note.jobs == jobs)]["trials/s (median)"]
+            if len(k) and len(sc):
+                print(f"kernel_to_script_trials_per_s_j{jobs}: {float(k.iloc[0] / sc.iloc[0]):.2f}")
     return 0
 
 

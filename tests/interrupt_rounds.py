@@ -3,18 +3,25 @@ signal from outside, then what the study holds, as one JSON line. Run in a scrip
 
 import faulthandler
 import json
+import os
 import signal
 import sys
 import warnings
 
-from tuning import Interrupted, Problem, tune
+from tuning import Problem, tune
+
+try:
+    from tuning import Interrupted
+except ImportError:  # the code before it (to show the tests failing there)
+    class Interrupted(Exception):
+        result = None
 from tuning.storage import open_storage, study_names
 
 
 def round_(i: int, jobs: int, storage: str | None, n_trials: int = 600) -> dict:
     """tune(bsmc, scenario 2, n_trials) until an interrupt (or the end); prints and returns what happened."""
     name = f"round{i}"
-    out: dict = {"i": i, "jobs": jobs, "storage": bool(storage)}
+    out: dict = {"i": i, "jobs": jobs, "storage": bool(storage), "me": os.getpid()}
     study = None
     print(f"go {i}", flush=True)
     with warnings.catch_warnings(record=True) as caught:
@@ -22,7 +29,9 @@ def round_(i: int, jobs: int, storage: str | None, n_trials: int = 600) -> dict:
         try:
             res = tune(Problem(controller="bsmc", scenarios=(2,)), n_trials=n_trials, seed=i, jobs=jobs,
                        storage=storage, study_name=name, verdict=False)
-            out["how"], study, out["pids"] = "finished", res.study, list(res.batch_pids)
+            # (the code before Interrupted returned with `interrupted` set: a stop too)
+            out["how"] = "Interrupted" if res.interrupted else "finished"
+            study, out["pids"] = res.study, list(getattr(res, "batch_pids", ()))
         except Interrupted as exc:
             out["how"], study, out["pids"] = "Interrupted", exc.result.study, list(exc.result.batch_pids)
         except KeyboardInterrupt:  # before the trials began (the objective's baseline runs): nothing to return
@@ -34,7 +43,7 @@ def round_(i: int, jobs: int, storage: str | None, n_trials: int = 600) -> dict:
     out["warnings"] = [f"{w.category.__name__}: {w.message}" for w in caught]
     trials = study.trials if study is not None else []
     out["states"] = [t.state.name for t in trials]
-    out["reasons"] = [t.user_attrs.get("fail_reason") for t in trials if t.state.name == "FAIL"]
+    out["reasons"] = [str(t.user_attrs.get("fail_reason")) for t in trials if t.state.name == "FAIL"]
     print("done " + json.dumps(out), flush=True)
     return out
 

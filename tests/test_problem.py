@@ -147,3 +147,24 @@ def test_the_search_derives_name_config_and_export_from_the_problem(tmp_path, ca
     assert study.study_name == "pd-s1-ise-T3" and study.user_attrs["config"] == p.config()
     tuned = yaml.safe_load(out.read_text())["tuned"]
     assert {k: tuned[k] for k in p.tuned()} == yaml.safe_load(yaml.safe_dump(p.tuned()))
+
+
+def test_problem_takes_one_requirement_or_scenario_as_typed_and_refuses_other_types():
+    """A single requirement text or Requirement, and a single scenario number, are what a user types; anything
+    else is refused naming the field and the type expected (a string was read letter by letter before)."""
+    from tuning.requirements import parse_requirement
+
+    assert Problem(requirements="peak<=500").requirements == (parse_requirement("peak<=500"),)
+    assert Problem(requirements=parse_requirement("rms<=1mrad")).requirements == (parse_requirement("rms<=1mrad"),)
+    assert Problem(scenarios=3).scenarios == (3,) and Problem(scenarios=[2, 3]).scenarios == (2, 3)
+    for field_name, value, says in (
+            ("requirements", 5, "requirements: expected a requirement text (e.g. 'peak<=500'), a Requirement or "
+                                "a tuple of them, got 5"),
+            ("requirements", ["peak<=500", 3], "requirements: expected a requirement text"),
+            ("scenarios", "23", "scenarios: expected a scenario number or a tuple of them, e.g. (2,) or (2, 3), "
+                                "got '23'"),
+            ("scenarios", [2.0], "scenarios: expected a scenario number or a tuple of them"),
+            ("scenarios", True, "scenarios: expected a scenario number or a tuple of them")):
+        with pytest.raises(ProblemError) as err:
+            Problem(**{field_name: value})
+        assert str(err.value).startswith(says) and err.value.field == field_name, str(err.value)

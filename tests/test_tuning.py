@@ -319,6 +319,7 @@ def test_one_ctrl_c_or_sigterm_stops_after_the_running_trial(tmp_path, monkeypat
                "--export", str(tmp_path / "s.yaml")])
     err = capsys.readouterr().err
     assert rc == 1 and "stopping after the running trial" in err and "stopped on request" in err, err
+    assert "to finish the planned 100000 trials, run the same command with --total 100000" in err, err
     ts = trials_of(url, "stop")
     n = 4 if jobs == 2 else 3
     assert [t.state for t in ts] == [TrialState.COMPLETE] * n and calls.value == n * 8
