@@ -220,7 +220,7 @@ class IntegratorOptions:
                 "jit": True, "compiler": "shell", "jit_temp_suffix": False, "jit_cleanup": False,
                 "jit_options": {
                     "cleanup": False,  # the folder goes at exit (_jit_dir); CasADi would race us
-                    "compiler": JIT_CACHE_COMMAND, "linker": JIT_CACHE_COMMAND,
+                    "compiler": jit_cache_command(), "linker": jit_cache_command(),
                     "flags": ["-O1"], "verbose": False, "directory": _jit_dir(),
                 },
             })
@@ -229,8 +229,12 @@ class IntegratorOptions:
 
 JIT_CACHE_SCRIPT = Path(__file__).with_name("jit_cache.py")
 JIT_INTERRUPTED = "jit-interrupted"  # jit_cache.INTERRUPTED: the script runs alone, importing nothing of ours
-# -I -S: no site, no user path: it starts in milliseconds (CasADi's system() ignores SIGINT while it runs)
-JIT_CACHE_COMMAND = f"{shlex.quote(sys.executable)} -I -S {shlex.quote(str(JIT_CACHE_SCRIPT))} gcc"
+
+
+def jit_cache_command() -> str:
+    """The compiler and linker command CasADi runs: jit_cache.py in front of gcc. -I -S: no site, no user path, so
+    it starts in milliseconds (CasADi's system() ignores SIGINT while it runs)."""
+    return f"{shlex.quote(sys.executable)} -I -S {shlex.quote(str(JIT_CACHE_SCRIPT))} gcc"
 _JIT_ROOT: str | None = None
 
 
@@ -318,11 +322,14 @@ def compiled(f: ca.Function, options: IntegratorOptions) -> ca.Function:
     if options.jit and c_compiler_available():
         jit = {k: v for k, v in options.casadi(jit=True).items()
                if k in ("jit", "compiler", "jit_temp_suffix", "jit_cleanup", "jit_options")}
-        try:
+        def build():
             return in_folder(jit["jit_options"]["directory"], ca.Function, f.name(), f.sx_in(), f.call(f.sx_in()),
                              f.name_in(), f.name_out(), jit)
+
+        try:
+            return build()
         except RuntimeError:
-            _jit_failed(f.name(), jit["jit_options"]["directory"])
+            _jit_failed(f.name(), jit["jit_options"]["directory"], build)
     else:
         _jit_off(options)
     return f
@@ -346,12 +353,22 @@ def _jit_off(options: IntegratorOptions) -> None:
         _warn_once("nocc", "no C compiler (gcc) found: CasADi graphs run interpreted, about 4.5x slower")
 
 
-def _jit_failed(name: str, folder: str) -> None:
-    """A failed JIT build: a Ctrl-C that killed the compiler (jit_cache.py left its mark) is raised as one;
-    anything else falls back to the interpreted graph, said once."""
+def _jit_failed(name: str, folder: str, retry=None):
+    """A failed JIT build: a Ctrl-C that killed the compiler (jit_cache.py left its mark) is raised as one. Else
+    the build is tried once more (`retry`): a compiler that fails is deterministic, so a retry that succeeds means
+    the first was cut short (a Ctrl-C that ended the compiler before its wrapper could mark it) and that is raised
+    as an interrupt too. A second failure falls back to the interpreted graph, said once (returns None)."""
     if os.path.exists(os.path.join(folder, JIT_INTERRUPTED)):
         raise KeyboardInterrupt(f"the JIT build of {name!r} was interrupted")
+    if retry is not None:
+        try:
+            retry()
+        except RuntimeError:
+            pass
+        else:
+            raise KeyboardInterrupt(f"the JIT build of {name!r} was interrupted")
     _warn_once("fail", f"JIT compilation of {name!r} failed: running interpreted, about 4.5x slower")
+    return None
 
 
 def jit_status(options: IntegratorOptions | None = None) -> str:
@@ -374,11 +391,15 @@ def make_integrator(name: str, dae: dict, grid: list[float], options: Integrator
         return o
 
     if options.jit and c_compiler_available():
-        try:
-            o = opts(True)
+        o = opts(True)
+
+        def build():
             return in_folder(o["jit_options"]["directory"], ca.integrator, name, solver, dae, 0.0, grid, o)
+
+        try:
+            return build()
         except RuntimeError:
-            _jit_failed(name, o["jit_options"]["directory"])
+            _jit_failed(name, o["jit_options"]["directory"], build)
     else:
         _jit_off(options)
     return ca.integrator(name, solver, dae, 0.0, grid, opts(False))

@@ -97,8 +97,10 @@ def check_horizon(duration: float, dt: float | None = None, prefix: str = "") ->
 
 
 def did_you_mean(word: str, known) -> str:
-    """' (did you mean 'x'?)' for the known word nearest a misspelt one (difflib's ratio >= 0.6), else ''."""
+    """' (did you mean 'x'?)' for the known word nearest a misspelt one (difflib's ratio >= 0.5, ignoring case:
+    'cl' -> 'c1', 'l1' -> 'L1'), else ''."""
     import difflib
 
-    near = difflib.get_close_matches(str(word), [str(k) for k in known], n=1, cutoff=0.6)
-    return f" (did you mean {near[0]!r}?)" if near else ""
+    names = {str(k).lower(): str(k) for k in known}
+    near = difflib.get_close_matches(str(word).lower(), list(names), n=1, cutoff=0.5)
+    return f" (did you mean {names[near[0]]!r}?)" if near and names[near[0]] != str(word) else ""

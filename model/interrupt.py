@@ -81,27 +81,55 @@ def waiting_threads() -> int:
 
 def run_to_end(target: Callable[[], None], name: str, cancel: Callable[[], None] | None = None) -> None:
     """target() in a new thread, waited for to its end even through a KeyboardInterrupt (which is raised once it has
-    ended): its CasADi call must not run on beside the caller's next one. `cancel`: called at the first interrupt.
+    ended): its CasADi call must not run on beside the caller's next one. `cancel`: called once, at the first
+    interrupt (a later interrupt meanwhile does not cut it short).
 
     The end is an Event the thread sets, not Thread.join: in Python 3.11 a KeyboardInterrupt inside join() can mark
-    a thread that still runs as stopped (the next join returns at once). It is waited for in POLL slices."""
-    done = threading.Event()
+    a thread that still runs as stopped (the next join returns at once). It is waited for in POLL slices. An
+    interrupt inside Thread.start, where it is not known whether the thread runs, is settled by a gate: the thread
+    runs target only if it passes the gate before the caller closes it."""
+    done, began = threading.Event(), threading.Event()
+    gate, closed = threading.Lock(), [False]
 
     def body() -> None:
         try:
+            with gate:
+                if closed[0]:
+                    return  # the caller gave it up: target never runs
+                began.set()
             target()
         finally:
             done.set()
 
     interrupt: BaseException | None = None
+    cancelled = False
+
+    def settle(exc: BaseException) -> None:
+        nonlocal interrupt, cancelled
+        interrupt = interrupt or exc
+        while cancel is not None and not cancelled:
+            try:
+                cancel()
+                cancelled = True
+            except KeyboardInterrupt:  # another one inside cancel(): call it again, to its end
+                continue
+
     t = threading.Thread(target=body, name=name, daemon=True)
     with waiting():
         try:
             t.start()  # waits for the thread to run: an interrupt can land here too
         except KeyboardInterrupt as exc:
-            interrupt = exc
-            if t.ident is None:  # it never started: nothing runs
-                raise
+            while True:
+                try:
+                    if not began.wait(1.0):  # a started thread passes the gate within microseconds
+                        with gate:
+                            closed[0] = not began.is_set()
+                    break
+                except KeyboardInterrupt:
+                    continue
+            if closed[0]:
+                raise  # target never runs: nothing to wait for
+            settle(exc)
         while True:
             try:
                 # in slices: a process's signal may be taken by another thread, and only this one's next
@@ -110,9 +138,7 @@ def run_to_end(target: Callable[[], None], name: str, cancel: Callable[[], None]
                     pass
                 break
             except KeyboardInterrupt as exc:  # the call goes on: wait for it, then raise (a later one adds nothing)
-                if interrupt is None and cancel is not None:
-                    cancel()
-                interrupt = interrupt or exc
+                settle(exc)
     if interrupt is not None:
         raise interrupt
 

@@ -20,11 +20,8 @@ Usage (by CasADi): python -I -S jit_cache.py gcc -O1 -fPIC -c SRC -o OBJ
 
 from __future__ import annotations
 
-import hashlib
 import os
 import signal
-import sys
-from pathlib import Path
 
 INTERRUPTED = "jit-interrupted"  # left in the working folder when a SIGINT ends this script
 
@@ -34,6 +31,14 @@ def _interrupted(signum, frame) -> None:
         os.close(os.open(INTERRUPTED, os.O_CREAT | os.O_WRONLY, 0o644))
     finally:
         os._exit(130)
+
+
+if __name__ == "__main__":  # first, before the imports below: a Ctrl-C from here on leaves the mark
+    signal.signal(signal.SIGINT, _interrupted)
+
+import hashlib  # noqa: E402
+import sys  # noqa: E402
+from pathlib import Path  # noqa: E402
 
 
 def cache_dir() -> Path:
@@ -125,5 +130,4 @@ def main(argv: list[str]) -> int:
 
 
 if __name__ == "__main__":
-    signal.signal(signal.SIGINT, _interrupted)
     sys.exit(main(sys.argv[1:]))

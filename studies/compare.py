@@ -223,7 +223,9 @@ def main(argv: list[str] | None = None) -> int:
                          "paper's robot)")
     a = ap.parse_args(argv)
     reqs = parse_requirements(a.require, a.requirements)
-    replay_path(a, *(recorded_path(a.gains) if a.trajectory is None or a.start is None else (None, "")))
+    # the files must agree on the path only where no flag gives it; the first file's scale otherwise
+    first = (load_gains(a.gains[0]), a.gains[0]) if a.gains else (None, "")
+    replay_path(a, *(recorded_path(a.gains) if a.trajectory is None or a.start is None else first))
     run_options = {"trajectory": a.trajectory, "start": a.start, "disturbance": a.disturbance, "seed": a.seed,
                    "disturbance_scale": a.disturbance_scale, "drive": drive_overrides(a),
                    "params": DeltaParams.from_yaml(a.params) if a.params else None}

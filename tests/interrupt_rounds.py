@@ -48,13 +48,13 @@ def round_(i: int, jobs: int, storage: str | None, n_trials: int = 600) -> dict:
     return out
 
 
-if __name__ == "__main__":  # python tests/interrupt_rounds.py JOBS ROUNDS [STORAGE]: the script's rounds, then one more
+if __name__ == "__main__":  # python tests/interrupt_rounds.py JOBS ROUNDS [FOLDER]: the script's rounds, then one more
     faulthandler.register(signal.SIGUSR1, all_threads=True)  # the test's dump of a round that hangs
     jobs, rounds = int(sys.argv[1]), int(sys.argv[2])
-    url = sys.argv[3] if len(sys.argv) > 3 else None
+    folder = sys.argv[3] if len(sys.argv) > 3 else None  # odd rounds on a journal there, even ones in memory
     # the integrators built first (a cold JIT cache compiles for seconds), so that the rounds' moments land in the
     # trials; an interrupt in a build is test_interrupts.py's own case
     tune(Problem(controller="bsmc", scenarios=(2,)), n_trials=2, seed=0, jobs=1, verdict=False)
     for k in range(rounds):
-        round_(k, jobs, url)
-    round_(rounds, jobs, url, n_trials=5)  # the next call after the interrupts works
+        round_(k, jobs, f"journal:{folder}/j{k}.log" if folder and k % 2 else None)
+    round_(rounds, jobs, None, n_trials=5)  # the next call after the interrupts works

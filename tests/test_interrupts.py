@@ -38,14 +38,14 @@ def test_interruptible_raises_the_interrupt_a_casadi_call_would_swallow():
 
     x = ca.SX.sym("x", 2)
     F = ca.integrator("osc", "cvodes", {"x": x, "ode": ca.vertcat(x[1], -x[0])}, 0.0,
-                      list(np.linspace(0.0, 2000.0, 2)), {"max_num_steps": 10**7, "reltol": 1e-12, "abstol": 1e-12})
+                      list(np.linspace(0.0, 20000.0, 2)), {"max_num_steps": 10**8, "reltol": 1e-12, "abstol": 1e-12})
     t0 = time.perf_counter()
     F(x0=[1.0, 0.0])
-    took = time.perf_counter() - t0  # one call: the signal lands in its middle
-    assert took > 0.02, f"the call takes {took:.3f} s: too short to land a signal in"
+    took = time.perf_counter() - t0  # one call: the signal lands in its first quarter
+    assert took > 0.1, f"the call takes {took:.3f} s: too short to land a signal in"
 
     def fire():
-        time.sleep(took / 3)
+        time.sleep(took / 4)
         os.kill(os.getpid(), signal.SIGINT)
 
     seen = {}
@@ -65,14 +65,14 @@ def test_interruptible_raises_the_interrupt_a_casadi_call_would_swallow():
     assert seen == {"direct": "RuntimeError", "interruptible": "KeyboardInterrupt"}, seen
 
 
-@pytest.mark.parametrize("jobs,storage", [(1, False), (2, True)])
-def test_sigint_at_ten_moments_stops_a_script_every_time(tmp_path, cli_env, jobs, storage):
+@pytest.mark.parametrize("jobs", [1, 2])
+def test_sigint_at_ten_moments_stops_a_script_every_time(tmp_path, cli_env, jobs):
     """A script runs tune(n_trials=600) ten times; SIGINT to its process group (a terminal's Ctrl-C) at ten moments
-    over the first 1.5 s of each: every round stops within 3 s with the study consistent, the script's next tune()
+    over the first 1.5 s of each, in memory and on a journal in turn: every round stops within 3 s with the study
+    consistent, the script's next tune()
     completes, and the process never crashes (no SystemError, no CasADi `rhs failed: KeyboardInterrupt`)."""
-    url = f"journal:{tmp_path / 'j.log'}" if storage else ""
     proc = subprocess.Popen([sys.executable, str(HERE / "interrupt_rounds.py"), str(jobs), str(len(MOMENTS)),
-                             *([url] if url else [])], cwd=tmp_path, env=cli_env, stdout=subprocess.PIPE,
+                             str(tmp_path)], cwd=tmp_path, env=cli_env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, start_new_session=True)  # its own group
     lines: queue.Queue = queue.Queue()
     reader = threading.Thread(target=lambda: [lines.put(x) for x in proc.stdout], daemon=True)

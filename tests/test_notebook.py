@@ -113,6 +113,7 @@ def test_a_kernel_interrupt_at_ten_moments_always_stops_tune(kernel, tmp_path, j
     """tune(n_trials=600) interrupted from the kernel at ten moments over its first 1.5 s (in memory, then on a
     journal, in turn): every cell ends within 3 s with the study consistent and no trial failed as an integrator
     failure; the next cell's tune() completes."""
+    hows = []
     for k, moment in enumerate(MOMENTS):
         url = f"journal:{tmp_path / f'j{k}.log'}" if k % 2 else None
         cell = kernel.run(f"round_({k}, {jobs}, {url!r})", interrupt_after_go=moment)
@@ -120,6 +121,8 @@ def test_a_kernel_interrupt_at_ten_moments_always_stops_tune(kernel, tmp_path, j
         out = done_line(cell["stdout"])
         check_round(out, jobs)
         assert cell["stopped_in"] < STOP_WITHIN, (moment, cell)
+        hows.append(out["how"])
+    assert hows.count("Interrupted") >= len(MOMENTS) - 2, hows  # most land in the trials, with a study to check
     last = done_line(kernel.run(f"round_(99, {jobs}, None, n_trials=5)")["stdout"])
     assert last["how"] == "finished" and last["states"] == ["COMPLETE"] * 5, last
 
@@ -132,7 +135,7 @@ def test_jobs_2_in_a_kernel_runs_on_two_processes_or_says_why(kernel):
     assert out["how"] == "finished"
     warned = [w for w in out["warnings"] if w.startswith("RunWarning")]
     helpers = [p for p in out["pids"] if p != out["me"]]  # processes beside the kernel that evaluated trials
-    assert len(helpers) == 1 or len(warned) == 1, out
+    assert len(helpers) == 1 and not warned, out  # here the helper can start: it must take trials, unwarned
 
 
 def test_progress_is_a_widget_in_a_kernel(kernel):

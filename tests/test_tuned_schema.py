@@ -75,8 +75,8 @@ def test_the_strict_sections_suggest_the_nearest_key_too(tmp_path):
 
 
 def test_every_key_the_export_writes_loads_back(tmp_path):
-    """Exports of problems that write the optional keys (robust draws, a random disturbance, a pick cycle, a
-    requirement) load under the strict schema, and every key they hold is in it."""
+    """Exports of problems that write the optional keys (robust draws, a random disturbance, a requirement, two
+    scenarios) load under the strict schema, and every key they hold is in it."""
     problems = [Problem(controller="pd", scenarios=(1,), duration=2.0),
                 Problem(controller="pd", scenarios=(1, 2), duration=2.0, robust=2, disturbance="random",
                         requirements="peak<=500")]
@@ -148,3 +148,5 @@ def test_fuzz_a_typo_of_any_tuned_key_is_refused_with_one_line(tmp_path_factory,
         load_gains(path)
     text = str(err.value)
     assert f"tuned: unknown key {wrong!r}" in text and "\n" not in text, text
+    if len(key) >= 6:  # one edit of a longer key: the key itself is among the nearest
+        assert "(did you mean '" in text, text

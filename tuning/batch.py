@@ -235,7 +235,10 @@ def in_main(objective: Objective) -> str | None:
                 found.append(cls.__qualname__)
             return None
 
-    Finder(io.BytesIO()).dump(objective)
+    try:
+        Finder(io.BytesIO()).dump(objective)
+    except Exception as exc:  # it does not pickle at all: no helper can have it
+        return f"{type(objective).__name__} (it does not pickle: {type(exc).__name__}: {exc})"
     return found[0] if found else None
 
 
@@ -254,8 +257,8 @@ def start_helpers(objective: Objective, n: int) -> list[Helper]:
         for _ in range(n):
             try:
                 helpers.append(Helper(objective, fork))
-            except OSError as exc:
-                why = f"a helper process could not start ({exc})"
+            except Exception as exc:  # out of processes or memory; an objective that does not pickle
+                why = f"a helper process could not start ({type(exc).__name__}: {exc})"
                 break
     if why is not None:
         warn_in_process(why)

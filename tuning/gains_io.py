@@ -158,4 +158,7 @@ def load_gains(path: str | os.PathLike[str], controller: str | None = None, prob
     fault = check_tuned(tuned, problem_cls.added_fields() if problem_cls is not None else ())
     if fault is not None:
         raise GainsFileError(f"{path}: {fault}")
+    if tuned.get("controller", name) != name:
+        raise GainsFileError(f"{path}: tuned.controller: {tuned['controller']!r}, but the file's gains are for "
+                             f"{name!r}")
     return GainsFile(name, gains, tuned, model)

@@ -165,6 +165,10 @@ class SearchConfig:
 
     def validate(self) -> None:
         """Everything that can be checked before anything is created; the InputError names the field."""
+        for name in ("trials", "total", "workers", "jobs"):
+            v = getattr(self, name)
+            if (v is not None or name != "total") and (isinstance(v, bool) or not isinstance(v, int)):
+                raise InputError(f"{name}: expected a whole number, got {v!r}", names=(name,))
         for name, ok, what in (("trials", self.trials >= 0, "0 or more"),
                                ("total", self.total is None or self.total >= 0, "0 or more"),
                                ("workers", self.workers >= 1, "at least 1"),
@@ -588,8 +592,9 @@ class Interrupted(KeyboardInterrupt):
     `interrupted` True and no verdict replay."""
 
     def __init__(self, result: TuningResult) -> None:
-        super().__init__(f"tune interrupted after {result.study.study_name!r} held {len(result.study.trials)} "
-                         "trials; its result is this exception's `result`")
+        n = len(result.study.trials)
+        super().__init__(f"tune interrupted; study {result.study.study_name!r} holds {n} trial{'' if n == 1 else 's'}"
+                         "; what it found is this exception's `result`")
         self.result = result
 
 
@@ -640,16 +645,18 @@ def tune(
     workers : int
         Worker processes (each its own integrators); more than one needs a storage they can all open.
     jobs : int
-        With one worker: trials drawn together, run by `jobs` - 1 forked helpers beside this process (which,
+        With one worker: trials drawn together, run by `jobs` - 1 helper processes beside this one (which,
         with the default sampler, draws the next batch meanwhile), told in order. The trials depend on `seed`
-        and `jobs`, not on the cores; where no helper can be forked (another thread alive, not Linux) the
-        batch runs here, to the same values.
+        and `jobs`, not on the cores. Helpers are forked where that is safe, else started (a notebook kernel,
+        another thread alive: a fresh interpreter, used once it is ready); where none can start, the batch runs
+        here, to the same values, and one RunWarning says so.
     refine : int
         IPOPT from the best N feasible trials after the search (0: off; docs/refine.md).
     callbacks : iterable of callables
-        callback(study, trial) after each trial of this process, as Optuna's optimize calls them.
+        callback(study, trial) after each trial of this process, as Optuna's optimize calls them (from the
+        thread that runs the job, while the calling thread waits).
     progress : bool
-        A progress bar on stderr.
+        A progress bar: a widget in a Jupyter kernel with ipywidgets, else tqdm's bar on stderr.
     stop : GracefulStop, optional
         A graceful stop the caller controls (e.g. from its own signal handlers): `stop.request()` ends the run
         after the running trial, a second request aborts it.
@@ -666,6 +673,12 @@ def tune(
     ------
     InputError
         A bad argument (the message names it), or a storage that cannot be used.
+    Interrupted
+        A KeyboardInterrupt (Ctrl-C, a notebook kernel's interrupt) stopped the run: the running trial is FAIL as
+        interrupted, none is left RUNNING, and the exception's `result` is what the run found (docs/python.md,
+        "Stopping"). The job runs in a thread of its own while this one waits, so the interrupt never lands inside
+        CasADi or a storage write. One before the trials begin (while the integrators are built) is a plain
+        KeyboardInterrupt: there is no result yet.
     """
     if not isinstance(problem, Problem):
         raise InputError(f"problem: expected a tuning.Problem, got {type(problem).__name__}", names=("problem",))
@@ -718,6 +731,6 @@ def run_stoppable(job: Callable[[], TuningResult], stop: GracefulStop) -> Tuning
         raise box["error"]
     res = box["value"]
     if interrupted:
-        res.interrupted = True
+        res.interrupted, res.aborted = True, False  # interrupted, not a second stop request
         raise Interrupted(res)
     return res

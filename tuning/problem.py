@@ -30,7 +30,7 @@ from controllers import CONTROLLERS, Controller
 from controllers.closed_loop import START_POSES
 from model.dae import FORMULATIONS
 from model.disturbances import DISTURBANCE_KINDS
-from model.errors import InputError
+from model.errors import InputError, did_you_mean
 from model.motion import PickCycle, TablePath
 from model.params import DeltaParams
 from model.robot import DeltaRobot
@@ -279,7 +279,9 @@ class Problem:
                                                  "stored by name: declare it with register=True")
             set_("controller", self.controller.name)
         if self.controller not in CONTROLLERS:
-            raise ProblemError("controller", f"unknown {self.controller!r}, expected one of {', '.join(CONTROLLERS)}")
+            near = did_you_mean(self.controller, CONTROLLERS)
+            raise ProblemError("controller", f"unknown {self.controller!r}{near}, expected one of "
+                                             f"{', '.join(CONTROLLERS)}")
         one = isinstance(self.scenarios, numbers.Integral) and not isinstance(self.scenarios, bool)
         items = (self.scenarios,) if one else self.scenarios
         if isinstance(items, str | bytes | Mapping) or not isinstance(items, Iterable) \
@@ -295,7 +297,8 @@ class Problem:
                                                 f"{', '.join(map(str, sorted(SCENARIOS)))})")
         set_("scenarios", scen)
         if self.cost not in COSTS:
-            raise ProblemError("cost", f"expected one of {', '.join(COSTS)}, got {self.cost!r}")
+            raise ProblemError("cost", f"expected one of {', '.join(COSTS)}, got {self.cost!r}"
+                                       f"{did_you_mean(self.cost, COSTS)}")
         for name, lo, hi in (("effort_weight", 0.0, math.inf), ("disturbance_scale", 0.0, math.inf)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and lo <= v <= hi):

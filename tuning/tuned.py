@@ -87,7 +87,7 @@ def per_scenario(value: Check, what: str) -> Check:
             try:
                 bad = value(x)
             except _Nested as exc:
-                raise _Nested(f"{k}.{exc.where}", exc.message) from None
+                raise _Nested(f"{k}.{exc.where}" if exc.where else str(k), exc.message) from None
             if bad is not None:
                 raise _Nested(str(k), f"expected {bad}, got {_shown(x)}")
         return None
@@ -119,6 +119,15 @@ def _trajectory(v):
     return None if isinstance(v, (str, dict)) else "a trajectory name, or the mapping of a path or pick cycle"
 
 
+def _drive(values: Mapping) -> str | None:
+    """The Drive's own check of its values (a mapping of known fields)."""
+    try:
+        Drive(**values)
+    except (TypeError, ValueError) as exc:
+        raise _Nested("", str(exc)) from None  # its message names the field
+    return None
+
+
 def _strings(v):
     return None if isinstance(v, list) and all(isinstance(s, str) for s in v) else "a list of strings"
 
@@ -127,12 +136,12 @@ def _rows(v):
     return None if isinstance(v, list) and all(isinstance(r, dict) for r in v) else "a list of mappings"
 
 
-_DRIVE = {f.name: (lambda x: None) for f in dataclasses.fields(Drive)}  # the Drive checks its own values
+_DRIVE = {f.name: (lambda x: None) for f in dataclasses.fields(Drive)}  # each known; values: _drive
 _ROBUST = {"draws": integer(1), "cvar": number(none=True), "seed": integer(),
            "common_random_numbers": kind(bool, "true or false")}
 
 PROBLEM_KEYS: dict[str, Check] = {  # Problem.tuned()'s form of the base Problem's fields
-    "controller": one_of(*CONTROLLERS),
+    "controller": lambda v: one_of(*CONTROLLERS)(v),  # as registered when the file is read
     "scenarios": _scenarios,
     "cost": one_of(*COSTS),
     "effort_weight": number(0.0),
@@ -146,7 +155,7 @@ PROBLEM_KEYS: dict[str, Check] = {  # Problem.tuned()'s form of the base Problem
     "disturbance_scale": number(0.0),
     "disturbance_seed": integer(),
     "formulation": one_of(*sorted(FORMULATIONS), none=True),
-    "drive": per_scenario(fields_of(_DRIVE, "drive fields"), "drive fields"),
+    "drive": per_scenario(lambda d: fields_of(_DRIVE, "drive fields")(d) or _drive(d), "drive fields"),
     "robust": lambda v: None if v is None else fields_of(_ROBUST, "robust draws' settings")(v),
     "requirements_stated": _strings,
     "settings": per_scenario(fields_of({"sample_rate": number(positive=True, none=True),
