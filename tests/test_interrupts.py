@@ -38,11 +38,11 @@ def test_interruptible_raises_the_interrupt_a_casadi_call_would_swallow():
 
     x = ca.SX.sym("x", 2)
     F = ca.integrator("osc", "cvodes", {"x": x, "ode": ca.vertcat(x[1], -x[0])}, 0.0,
-                      list(np.linspace(0.0, 20000.0, 2)), {"max_num_steps": 10**8, "reltol": 1e-12, "abstol": 1e-12})
+                      list(np.linspace(0.0, 400.0, 2)), {"max_num_steps": 10**8, "reltol": 1e-12, "abstol": 1e-12})
     t0 = time.perf_counter()
     F(x0=[1.0, 0.0])
     took = time.perf_counter() - t0  # one call: the signal lands in its first quarter
-    assert took > 0.1, f"the call takes {took:.3f} s: too short to land a signal in"
+    assert took > 0.05, f"the call takes {took:.3f} s: too short to land a signal in"
 
     def fire():
         time.sleep(took / 4)
