@@ -18,6 +18,7 @@ most one simulation later.
 from __future__ import annotations
 
 import contextlib
+import signal
 import threading
 from collections.abc import Callable
 from typing import TypeVar
@@ -29,8 +30,10 @@ def interruptible(fn: Callable[..., T], /, *args, cancel: Callable[[], None] | N
     """fn(*args, **kwargs), such that a KeyboardInterrupt arriving meanwhile is raised here once it returns.
 
     Called from a thread other than the main one (where CasADi never checks for signals, and no signal is
-    delivered), it is a plain call. `cancel`: called (in the main thread) when the interrupt arrives, to cut a long
-    call short (an optimiser whose callbacks then return at once).
+    delivered), or where SIGINT has a handler other than Python's own (a command's GracefulStop, which decides
+    itself where a Ctrl-C may raise), it is a plain call: no thread is started. `cancel`: called (in the main
+    thread) when the interrupt arrives, to cut a long call short (an optimiser whose callbacks then return at
+    once).
 
     Returns
     -------
@@ -43,7 +46,8 @@ def interruptible(fn: Callable[..., T], /, *args, cancel: Callable[[], None] | N
         A signal's KeyboardInterrupt (Python's default SIGINT handler, or a handler that raises it) that arrived
         while fn ran; fn's own result or error is then dropped.
     """
-    if threading.current_thread() is not threading.main_thread():
+    if threading.current_thread() is not threading.main_thread() \
+            or signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
         return fn(*args, **kwargs)
     out: dict = {}
 
