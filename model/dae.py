@@ -26,6 +26,7 @@ import numpy as np
 
 from .errors import InputError
 from .interrupt import run_to_end
+from .jit_cache import INTERRUPTED as JIT_INTERRUPTED
 from .robot import DeltaRobot
 
 
@@ -228,7 +229,6 @@ class IntegratorOptions:
 
 
 JIT_CACHE_SCRIPT = Path(__file__).with_name("jit_cache.py")
-JIT_INTERRUPTED = "jit-interrupted"  # jit_cache.INTERRUPTED: the script runs alone, importing nothing of ours
 
 
 def jit_cache_command() -> str:

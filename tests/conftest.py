@@ -104,10 +104,16 @@ def loop_for(closed_loop):
     return get
 
 
-@pytest.fixture
-def cli_env():
+def subprocess_env() -> dict:
+    """The environment of a test's subprocess (a command, a script, a kernel): this checkout first on the path,
+    Agg plots, no developer's storage."""
     env = dict(os.environ)
     env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
     env["MPLBACKEND"] = "Agg"
     env.pop("DELTA_STORAGE", None)
     return env
+
+
+@pytest.fixture
+def cli_env():
+    return subprocess_env()

@@ -82,15 +82,9 @@ def kernel(tmp_path_factory, cli_env_module):
 
 @pytest.fixture(scope="module")
 def cli_env_module():
-    import os
+    from tests.conftest import subprocess_env
 
-    from tests.conftest import ROOT
-
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
-    env["MPLBACKEND"] = "Agg"
-    env.pop("DELTA_STORAGE", None)
-    return env
+    return subprocess_env()  # cli_env's, for the module's one kernel
 
 
 def test_importing_tuning_prints_nothing_in_a_kernel_without_ipywidgets(tmp_path, cli_env_module):
